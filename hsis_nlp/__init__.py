@@ -1,0 +1,12 @@
+"""hsis_nlp: example-based inverse linear blend skinning as CasADi NLPs.
+
+Given a rest mesh and deformed poses with the same vertices, recover handle
+transformations and per-vertex weights (Hyperspectral Inverse Skinning, Liu,
+Tan, Deng and Gingold, CGF 2020), with the closest flat and the
+minimum-volume enclosing simplex written once as CasADi NLPs and solved by
+IPOPT (nlopt as a cross-check).
+"""
+
+__version__ = "0.1.0"
+
+from .errors import HsisError, MeshError, RigError, ProblemError, SolverError  # noqa: F401
