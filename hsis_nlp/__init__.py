@@ -9,4 +9,9 @@ IPOPT (nlopt as a cross-check).
 
 __version__ = "0.1.0"
 
-from .errors import HsisError, MeshError, RigError, ProblemError, SolverError  # noqa: F401
+from .errors import HsisError, MeshError, RigError, ProblemError, SolverError  # noqa: F401,E402
+from .mesh import load_animation, load_mesh, one_ring  # noqa: F401,E402
+from .rig import Rig, lbs, load_rig, save_rig, read_skin_text, write_skin_text  # noqa: F401,E402
+from .metrics import evaluate, e_rms  # noqa: F401,E402
+from .pipeline import skin  # noqa: F401,E402
+from .backends import solve  # noqa: F401,E402

@@ -159,6 +159,292 @@ def _evaluate(args):
 
 
 # ---------------------------------------------------------------------------
+# hsis skin, hsis demo (the pipeline; see hsis_nlp.pipeline)
+
+
+def _skin_options(parser):
+    parser.add_argument("-H", "--handles", type=int, default=10, help="number of handles (default 10)")
+    parser.add_argument("--no-refine", action="store_true",
+                        help="skip Stage 5 (the plain HSIS pipeline)")
+    parser.add_argument("--flat-solver", default="alternating",
+                        help="back-end of the closest-flat NLP: alternating (default), ipopt, "
+                        "nlopt:ALGORITHM")
+    parser.add_argument("--flat-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="option of the flat back-end (repeatable), e.g. max_iter=400")
+    parser.add_argument("--outlier-fraction", type=float, default=0.0,
+                        help="robust MVES: fraction of flat points discarded before enclosing "
+                        "(for noisy captures; default 0 = hard constraints)")
+    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+
+
+def _skin_arguments(parser):
+    parser.add_argument("rest", metavar="REST", help="rest-pose mesh (OBJ, PLY, OFF)")
+    parser.add_argument("poses", metavar="POSES", nargs="+",
+                        help="deformed poses: a folder, a quoted glob or files")
+    parser.add_argument("-o", "--out", required=True, metavar="OUT",
+                        help="output folder: rig.npz, report.json (and poses/)")
+    parser.add_argument("--write-poses", action="store_true",
+                        help="also write the reconstructed poses as OBJ files in OUT/poses/")
+    parser.add_argument("--save-problems", metavar="DIR",
+                        help="save the stage problems solved as problem files in DIR")
+    _skin_options(parser)
+
+
+def _progress(quiet):
+    if quiet:
+        return None
+    import time
+
+    t0 = time.perf_counter()
+
+    def say(stage, msg):
+        sys.stderr.write(f"[{time.perf_counter() - t0:7.1f}s] {stage:<13} {msg}\n")
+        sys.stderr.flush()
+
+    return say
+
+
+def _summary_table(report, out):
+    st = report["stages"]
+    w = out.write
+    w(f"\n{'stage':<14}{'seconds':>9}  result\n")
+    w(f"{'per-vertex':<14}{st['per_vertex']['seconds']:>9.2f}  "
+      f"{st['per_vertex']['degenerate_vertices']} degenerate rings\n")
+    f = st["closest_flat"]
+    w(f"{'closest flat':<14}{f['seconds']:>9.2f}  {f['solver']} {f['status']}, "
+      f"{f['iterations']} iterations, flat E_RMS {f['e_rms']:.4f}\n")
+    m = st["mves"]
+    w(f"{'mves':<14}{m['seconds']:>9.2f}  ipopt {m['status']}, {m['rounds']} rounds, "
+      f"{m['working_set']} points in the working set\n")
+    w(f"{'weights':<14}{st['weights']['seconds']:>9.2f}  {st['weights']['sweeps']} active-set sweeps\n")
+    if "refine" in st:
+        w(f"{'refine':<14}{st['refine']['seconds']:>9.2f}  {st['refine']['iterations']} iterations\n")
+    w(f"\nE_RMS {report['e_rms']:.4f}   max distance {report['max_distance']:.4f}   "
+      f"flat lower bound {report['flat_lower_bound_e_rms']:.4f}   "
+      f"compression {report['compression_ratio']:.2f}   total {report['seconds']:.1f} s\n")
+    for msg in report.get("warnings", []):
+        w(f"warning: {msg}\n")
+
+
+def _run_skin(rest, faces, poses, args, out_dir, pose_sources=None):
+    """Run the pipeline, then write rig.npz and report.json into out_dir atomically."""
+    import os
+    import shutil
+    import tempfile
+
+    from .pipeline import skin
+    from .rig import save_rig, write_obj_sequence
+
+    problems = [] if getattr(args, "save_problems", None) else None
+    rig, report = skin(
+        rest, poses, faces, handles=args.handles, refine=not args.no_refine,
+        flat_solver=args.flat_solver, flat_options=_key_values(args.flat_option, "--flat-option"),
+        outlier_fraction=args.outlier_fraction, seed=args.seed,
+        progress=_progress(args.quiet), problems_out=problems,
+    )
+    report["inputs"] = pose_sources or {}
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".hsis-", dir=out_dir.parent))
+    try:
+        save_rig(tmp / "rig.npz", rig)
+        if getattr(args, "write_poses", False):
+            write_obj_sequence(tmp / "poses", rig.reconstruct(rest), faces)
+        with open(tmp / "report.json", "w") as fh:
+            json.dump(report, fh, indent=1, default=str)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for item in tmp.iterdir():
+            target = out_dir / item.name
+            if target.is_dir():
+                shutil.rmtree(target)
+            os.replace(item, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if problems:
+        from .problem_file import save_problem
+
+        pdir = Path(args.save_problems)
+        pdir.mkdir(parents=True, exist_ok=True)
+        for prob in problems:
+            save_problem(pdir, prob, provenance={"command": "hsis skin", **(pose_sources or {})})
+    return rig, report
+
+
+@register("skin", "recover an LBS rig (handles and weights) from an animation", _skin_arguments)
+def _skin(args):
+    from .mesh import load_animation
+
+    anim = load_animation(args.rest, _poses_spec(args.poses))
+    rest, faces, poses = anim
+    _, report = _run_skin(rest, faces, poses, args, args.out,
+                          {"rest": str(args.rest), "poses": list(args.poses)})
+    _summary_table(report, sys.stdout)
+    sys.stdout.write(f"wrote {Path(args.out) / 'rig.npz'} and {Path(args.out) / 'report.json'}\n")
+    return 0
+
+
+def _demo_arguments(parser):
+    parser.add_argument("-o", "--out", default="hsis-demo", metavar="DIR",
+                        help="folder for the example animation and the result (default hsis-demo)")
+    _skin_options(parser)
+    parser.set_defaults(handles=6)
+
+
+@register("demo", "make a synthetic animation with ground truth and skin it", _demo_arguments)
+def _demo(args):
+    from .metrics import evaluate
+    from .synthetic import demo_animation, write_animation
+
+    anim = demo_animation(seed=args.seed)
+    out = Path(args.out)
+    paths = write_animation(out / "animation", anim)
+    sys.stdout.write(f"{anim.summary()}\nwrote the example to {out / 'animation'}\n")
+    gt = evaluate(anim.rest, anim.poses, anim.rig)
+    rig, report = _run_skin(anim.rest, anim.faces, anim.poses, args, out / "result",
+                            {"rest": str(paths.rest), "poses": [str(p) for p in paths.poses]})
+    _summary_table(report, sys.stdout)
+    sys.stdout.write(f"\n{'rig':<22}{'handles':>8}{'E_RMS':>12}{'max dist':>12}\n")
+    sys.stdout.write(f"{'ground truth':<22}{gt['n_handles']:>8}{gt['e_rms']:>12.2e}"
+                     f"{gt['max_distance']:>12.2e}\n")
+    sys.stdout.write(f"{'hsis skin':<22}{rig.n_handles:>8}{report['e_rms']:>12.2e}"
+                     f"{report['max_distance']:>12.2e}\n")
+    sys.stdout.write(f"\ntry: hsis evaluate {paths.rest} {Path(paths.rest).parent / 'poses'} "
+                     f"{out / 'result' / 'rig.npz'}\n")
+    return 0
+
+
+# ---------------------------------------------------------------------------
+# hsis solve, hsis compare (saved problem files; see hsis_nlp.problem_file)
+
+
+def _key_values(items, arg="--option"):
+    """``["max_iter=100", ...]`` -> ``{"max_iter": "100", ...}`` (back-ends coerce)."""
+    out = {}
+    for item in items or []:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise HsisError(f"{arg}: expected KEY=VALUE, got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _solve_arguments(parser):
+    parser.add_argument("file", metavar="FILE", help="problem manifest (.json) or recipe")
+    parser.add_argument(
+        "--solver", default="ipopt",
+        help="ipopt, nlopt:ALGORITHM (LD_SLSQP, LD_MMA, LD_CCSAQ, LD_LBFGS, AUGLAG[:LOCAL]) "
+        "or alternating (closest flat only); default ipopt",
+    )
+    parser.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE",
+        help="a solver option (repeatable), e.g. max_iter=200 or maxtime=60",
+    )
+    parser.add_argument("--time-limit", type=float, metavar="SECONDS",
+                        help="wall-time limit, passed as the back-end's own option")
+    parser.add_argument("--out", metavar="JSON", help="write the Result (with x) as JSON")
+
+
+def _print_result(problem, result, ref, out):
+    w = out.write
+    w(f"problem      {getattr(problem, 'source', '') or problem.name}\n")
+    w(f"             {problem.describe()}\n")
+    w(f"solver       {result.solver}\n")
+    w(f"status       {result.status.value}   (native: {result.native_status})\n")
+    if result.message and result.message != str(result.native_status):
+        w(f"message      {result.message}\n")
+    w(f"objective    {result.objective:.12g}\n")
+    w(f"violation    {result.constraint_violation:.3e}\n")
+    w(f"iterations   {result.iterations}   evaluations {result.evaluations}\n")
+    w(f"seconds      {result.seconds:.3f}   (building the solver {result.build_seconds:.3f})\n")
+    for k, v in problem.stage_metrics(result.x).items():
+        w(f"{k:<12} {v:.6g}\n")
+    if ref is None:
+        w("reference    none in the manifest\n")
+    else:
+        verdict = "reached" if ref["reached"] else "NOT reached"
+        if ref["better"]:
+            verdict += " (below the reference)"
+        w(f"reference    {ref['reference']:.12g} +- {ref['tolerance']:.3g}: {verdict}, "
+          f"difference {ref['difference']:+.3e}\n")
+        if "e_rms" in ref:
+            w(f"reference    E_RMS {ref['e_rms_reference']:.6g} +- {ref['e_rms_tolerance']:.3g}, "
+              f"difference {ref['e_rms_difference']:+.3e}\n")
+
+
+@register("solve", "solve a saved problem file with one solver", _solve_arguments)
+def _solve(args):
+    from .backends import solve
+    from .compare import solver_options
+    from .problem_file import check_reference, load_problem
+
+    problem = load_problem(args.file)
+    opts = solver_options(args.solver, {args.solver: _key_values(args.option)}, args.time_limit)
+    result = solve(problem, args.solver, opts)
+    ref = check_reference(problem, result)
+    _print_result(problem, result, ref, sys.stdout)
+    if args.out:
+        d = json.loads(result.to_json())
+        d["problem"] = getattr(problem, "source", None)
+        d["stage"] = problem.stage
+        d["metrics"] = problem.stage_metrics(result.x)
+        d["reference_check"] = ref
+        Path(args.out).write_text(json.dumps(d, indent=1) + "\n")
+    return 0 if result.ok else 1
+
+
+def _compare_arguments(parser):
+    parser.add_argument("files", metavar="FILE", nargs="+",
+                        help="problem manifests (.json) or recipes")
+    parser.add_argument(
+        "--solvers", default="ipopt,nlopt:LD_SLSQP,alternating",
+        help="comma-separated solvers (default ipopt,nlopt:LD_SLSQP,alternating)",
+    )
+    parser.add_argument(
+        "--option", action="append", default=[], metavar="[SOLVER/]KEY=VALUE",
+        help="a solver option (repeatable); SOLVER is a back-end (nlopt) or a full "
+        "name (nlopt:LD_MMA); without it the option goes to every solver",
+    )
+    parser.add_argument("--time-limit", type=float, metavar="SECONDS",
+                        help="wall-time limit of every solve (the back-end's own option)")
+    parser.add_argument("--out", metavar="DIR",
+                        help="write table.md, table.csv, results.json and one PNG per problem")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+
+
+@register("compare", "every solver on every saved problem: table and plots", _compare_arguments)
+def _compare(args):
+    from .compare import compare, markdown_table, write_outputs
+    from .problem_file import load_problem
+
+    solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    if not solvers:
+        raise HsisError("--solvers: give at least one solver, e.g. ipopt,nlopt:LD_SLSQP")
+    options = {}
+    for key, value in _key_values(args.option).items():
+        target, slash, name = key.rpartition("/")
+        for s in ([target] if slash else solvers):
+            options.setdefault(s, {})[name] = value
+    problems = [load_problem(f) for f in args.files]
+
+    def progress(row):
+        print(f"{row['problem']:<28} {row['solver']:<22} {row['status']:<18} "
+              f"{row['seconds']:8.2f} s", file=sys.stderr)
+
+    rows = compare(problems, solvers, options, args.time_limit, progress=progress)
+    sys.stdout.write(markdown_table(rows))
+    if args.out:
+        cmd = " ".join(["hsis compare", *args.files, "--solvers", ",".join(solvers)]
+                       + [f"--option {o}" for o in args.option]
+                       + ([f"--time-limit {args.time_limit:g}"] if args.time_limit else [])
+                       + [f"--out {args.out}"])
+        written = write_outputs(rows, args.out, command=cmd, plots=not args.no_plots)
+        print(f"wrote {written['markdown']}, {written['csv']} and "
+              f"{len(written['plots'])} plots", file=sys.stderr)
+    return 0
+
+
+# ---------------------------------------------------------------------------
 # entry point
 
 

@@ -1,0 +1,59 @@
+"""Solver back-ends and their registry.
+
+``solve(problem, "ipopt")``, ``solve(problem, "nlopt:LD_SLSQP")``,
+``solve(problem, "alternating")``: every back-end takes a Problem and returns
+a Result; not converging is a Result, not an exception.
+"""
+
+import importlib
+
+from ..errors import SolverError
+
+#: back-end name -> module that defines ``solve(problem, options, algorithm)``
+BACKENDS = {
+    "ipopt": "hsis_nlp.backends.ipopt",
+    "nlopt": "hsis_nlp.backends.nlopt",
+    "alternating": "hsis_nlp.backends.alternating",
+}
+
+
+def parse_solver(name):
+    """Split ``"nlopt:LD_SLSQP"`` into ``("nlopt", "LD_SLSQP")``; check the name."""
+    base, _, algo = str(name).partition(":")
+    base = base.strip().lower()
+    if base not in BACKENDS:
+        raise SolverError(
+            f"solver: unknown back-end {name!r}; expected one of "
+            f"{', '.join(sorted(BACKENDS))} (nlopt takes an algorithm: nlopt:LD_SLSQP)"
+        )
+    return base, (algo.strip() or None)
+
+
+def get_backend(name):
+    """The module of a back-end by name."""
+    base, _ = parse_solver(name)
+    try:
+        return importlib.import_module(BACKENDS[base])
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise SolverError(f"solver {base!r} is not available: {exc}") from exc
+
+
+def solve(problem, solver="ipopt", options=None, x0=None):
+    """Solve ``problem`` with the named back-end.
+
+    Parameters
+    ----------
+    problem : Problem
+    solver : str
+        ``"ipopt"``, ``"nlopt:ALGORITHM"`` or ``"alternating"``.
+    options : dict, optional
+        Back-end options.
+    x0 : (n,) float array, optional
+        Initial point (default ``problem.x0``).
+
+    Returns
+    -------
+    Result
+    """
+    base, algo = parse_solver(solver)
+    return get_backend(base).solve(problem, options=dict(options or {}), x0=x0, algorithm=algo)

@@ -1,0 +1,378 @@
+"""Many solvers on many problems: one table (Markdown and CSV) and a plot per problem.
+
+>>> rows = compare([problem], ["ipopt", "nlopt:LD_SLSQP", "alternating"])
+>>> write_outputs(rows, "results/compare-suite")
+
+Every solver runs on every problem from the problem's own initial point. A
+solver that cannot take a problem (``alternating`` on a constrained stage,
+``nlopt:LD_MMA`` on equalities ...) gives a row with status ``error`` and
+the reason; nothing is raised. Objectives and violations in the table are
+the Problem's own numbers (the Result contract); ``E_RMS`` is the stage's
+metric where it defines one.
+"""
+
+import csv
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .backends import parse_solver, solve
+from .errors import HsisError
+from .result import Status
+
+#: the option each back-end uses for a wall-time limit (for ``time_limit``)
+TIME_OPTION = {"ipopt": "max_wall_time", "nlopt": "maxtime", "alternating": "max_time"}
+
+#: table columns: (key, heading)
+COLUMNS = [
+    ("problem", "problem"),
+    ("solver", "solver"),
+    ("status", "status"),
+    ("objective", "objective"),
+    ("reference_difference", "f - f_ref"),
+    ("reached", "ref reached"),
+    ("constraint_violation", "violation"),
+    ("e_rms", "E_RMS"),
+    ("iterations", "iterations"),
+    ("evaluations", "evaluations"),
+    ("seconds", "seconds"),
+]
+
+
+def solver_options(solver, options=None, time_limit=None):
+    """The options of one solver from a dict keyed by back-end or full solver name.
+
+    Parameters
+    ----------
+    solver : str
+        ``"ipopt"``, ``"nlopt:LD_SLSQP"`` ...
+    options : dict, optional
+        ``{"nlopt": {...}, "nlopt:LD_SLSQP": {...}, "ipopt": {...}}``; the
+        back-end's entry is applied first, then the full name's.
+    time_limit : float, optional
+        Seconds, set through :data:`TIME_OPTION` unless the options set it.
+
+    Returns
+    -------
+    dict
+    """
+    base, _ = parse_solver(solver)
+    out = {}
+    options = options or {}
+    out.update(options.get(base, {}))
+    if solver != base:
+        out.update(options.get(solver, {}))
+    if time_limit is not None and TIME_OPTION.get(base) not in out:
+        out[TIME_OPTION[base]] = float(time_limit)
+    return out
+
+
+def problem_label(problem):
+    """Short name of a problem for tables and file names (its file stem, else stage and name)."""
+    src = getattr(problem, "source", None)
+    if src:
+        return Path(src).stem
+    return f"{problem.stage}-{problem.name}" if problem.name else problem.stage
+
+
+def run_one(problem, solver, options=None, label=None):
+    """One solver on one problem, as a table row (never raises for solver trouble).
+
+    Parameters
+    ----------
+    problem : Problem
+    solver : str
+    options : dict, optional
+        Options of that solver.
+    label : str, optional
+        The problem's name in the table.
+
+    Returns
+    -------
+    dict
+        The :data:`COLUMNS` keys, plus ``stage``, ``message``,
+        ``native_status``, ``reference``, ``reference_tolerance``,
+        ``history`` (list of (seconds, objective)) and ``options``.
+    """
+    from .problem_file import check_reference
+
+    row = {
+        "problem": label or problem_label(problem),
+        "stage": problem.stage,
+        "solver": solver,
+        "options": dict(options or {}),
+    }
+    try:
+        res = solve(problem, solver, options)
+    except HsisError as exc:
+        row.update(_error_row(str(exc)))
+        return row
+    except Exception as exc:  # noqa: BLE001 - a crashing solver is a row, not a crash
+        row.update(_error_row(f"{type(exc).__name__}: {exc}"))
+        return row
+    metrics = {}
+    try:
+        metrics = problem.stage_metrics(res.x)
+    except Exception as exc:  # noqa: BLE001
+        metrics = {"metrics_error": str(exc)}
+    ref = check_reference(problem, res)
+    row.update({
+        "status": Status(res.status).value,
+        "objective": float(res.objective),
+        "constraint_violation": float(res.constraint_violation),
+        "e_rms": metrics.get("e_rms"),
+        "iterations": int(res.iterations),
+        "evaluations": int(res.evaluations),
+        "seconds": float(res.seconds),
+        "message": res.message,
+        "native_status": res.native_status,
+        "metrics": {k: v for k, v in metrics.items() if k != "e_rms"},
+        "reference": ref["reference"] if ref else None,
+        "reference_tolerance": ref["tolerance"] if ref else None,
+        "reference_difference": ref["difference"] if ref else None,
+        "reached": ref["reached"] if ref else None,
+        "history": [(float(t), float(f)) for t, f in res.history],
+        "constrained": problem.m > 0,
+        "options": res.summary()["options"],
+    })
+    return row
+
+
+def _error_row(reason):
+    return {
+        "status": Status.ERROR.value,
+        "objective": None,
+        "constraint_violation": None,
+        "e_rms": None,
+        "iterations": 0,
+        "evaluations": 0,
+        "seconds": 0.0,
+        "message": reason,
+        "native_status": None,
+        "metrics": {},
+        "reference": None,
+        "reference_tolerance": None,
+        "reference_difference": None,
+        "reached": None,
+        "history": [],
+    }
+
+
+def compare(problems, solvers, options=None, time_limit=None, progress=None):
+    """Every solver on every problem.
+
+    Parameters
+    ----------
+    problems : list of Problem or of (label, Problem)
+    solvers : list of str
+    options : dict, optional
+        Per back-end or per solver options (see :func:`solver_options`).
+    time_limit : float, optional
+        Wall-time limit in seconds for every solve.
+    progress : callable, optional
+        ``progress(row)`` after every solve.
+
+    Returns
+    -------
+    list of dict
+        One row per (problem, solver), problems outer (see :func:`run_one`).
+    """
+    rows = []
+    for item in problems:
+        label, prob = item if isinstance(item, tuple) else (problem_label(item), item)
+        for s in solvers:
+            try:
+                opts = solver_options(s, options, time_limit)
+            except HsisError as exc:  # unknown solver name: a row too
+                row = {"problem": label, "stage": prob.stage, "solver": s, "options": {}}
+                row.update(_error_row(str(exc)))
+            else:
+                row = run_one(prob, s, opts, label=label)
+            rows.append(row)
+            if progress is not None:
+                progress(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------
+# output
+
+
+def _cell(key, v):
+    if v is None:
+        return "" if key != "e_rms" else "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if key in ("objective", "reference_difference"):
+        return f"{v:.10g}"
+    if key == "constraint_violation":
+        return f"{v:.2e}"
+    if key == "e_rms":
+        return f"{v:.4f}"
+    if key == "seconds":
+        return f"{v:.3f}"
+    return str(v)
+
+
+def markdown_table(rows):
+    """The rows as a GitHub Markdown table, with the error reasons listed below it.
+
+    Parameters
+    ----------
+    rows : list of dict
+
+    Returns
+    -------
+    str
+    """
+    head = "| " + " | ".join(h for _, h in COLUMNS) + " |"
+    sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
+    lines = [head, sep]
+    for r in rows:
+        lines.append("| " + " | ".join(_cell(k, r.get(k)).replace("|", "/") for k, _ in COLUMNS)
+                     + " |")
+    notes = [r for r in rows if r.get("status") != Status.SUCCESS.value and r.get("message")]
+    if notes:
+        lines += ["", "Solver messages (rows not reporting success):", ""]
+        for r in notes:
+            msg = re.sub(r"\s+", " ", str(r["message"]))
+            lines.append(f"- {r['problem']} / {r['solver']}: {r['status']}: {msg}")
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(rows, path):
+    """Write the table as CSV (the :data:`COLUMNS` plus stage, reference, tolerance, message).
+
+    Parameters
+    ----------
+    rows : list of dict
+    path : str or os.PathLike
+    """
+    keys = [k for k, _ in COLUMNS] + ["stage", "reference", "reference_tolerance",
+                                      "native_status", "message"]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(keys)
+        for r in rows:
+            w.writerow(["" if r.get(k) is None else r.get(k) for k in keys])
+
+
+def plot_histories(rows, out_dir):
+    """One PNG per problem: objective against seconds, one line per solver.
+
+    matplotlib (Agg) is imported here only. A problem whose objectives are all
+    positive gets a logarithmic y axis; seconds are on a logarithmic axis.
+
+    Parameters
+    ----------
+    rows : list of dict
+    out_dir : str or os.PathLike
+
+    Returns
+    -------
+    list of pathlib.Path
+        The PNG files written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    written = []
+    by_problem = {}
+    for r in rows:
+        by_problem.setdefault(r["problem"], []).append(r)
+    for label, rs in by_problem.items():
+        fig, ax = plt.subplots(figsize=(7, 4.5), dpi=100)
+        lines = []
+        for r in rs:
+            h = [(t, f) for t, f in (r.get("history") or []) if math.isfinite(f)]
+            if not h:
+                continue
+            t = np.array([p[0] for p in h], dtype=float)
+            f = np.array([p[1] for p in h], dtype=float)
+            if not r.get("constrained", True):
+                # every iterate is feasible: plot the best objective so far
+                f = np.minimum.accumulate(f)
+            lines.append((r, t, f))
+        pos = [t[t > 0].min() for _, t, _ in lines if (t > 0).any()]
+        t_floor = 0.5 * min(pos) if pos else 1e-6
+        ys = np.concatenate([f for _, _, f in lines]) if lines else np.zeros(0)
+        positive = ys.size > 0 and ys.min() > 0
+        for r, t, f in lines:
+            ax.plot(np.maximum(t, t_floor), f, label=f"{r['solver']} ({r['status']})", lw=1.3)
+            ax.plot([max(t[-1], t_floor)], f[-1:], "o", color=ax.lines[-1].get_color(), ms=4)
+        if lines:
+            # keep wild iterates (restoration phases, infeasible trial points) off the scale
+            lo = ys.min()
+            hi = max(max(f[0] for _, _, f in lines), max(f[-1] for _, _, f in lines))
+            if positive:
+                ax.set_ylim(lo / 1.5, hi * 1.5)
+            elif hi > lo:
+                pad = 0.05 * (hi - lo)
+                ax.set_ylim(lo - pad, hi + pad)
+        ref = next((r.get("reference") for r in rs if r.get("reference") is not None), None)
+        if ref is not None and (not positive or ref > 0):
+            ax.axhline(ref, color="k", ls=":", lw=1, label="reference")
+        ax.set_xscale("log")
+        if positive:
+            ax.set_yscale("log")
+        ax.set_xlabel("seconds")
+        ax.set_ylabel("objective")
+        ax.set_title(label)
+        ax.grid(True, which="both", alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out_dir / f"{_file_name(label)}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def _file_name(label):
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(label)).strip("_") or "problem"
+
+
+def write_outputs(rows, out_dir, command=None, plots=True):
+    """Write ``table.md``, ``table.csv``, ``results.json`` and the PNGs into ``out_dir``.
+
+    Parameters
+    ----------
+    rows : list of dict
+    out_dir : str or os.PathLike
+    command : str, optional
+        The command that made the table (written at the top of table.md).
+    plots : bool
+
+    Returns
+    -------
+    dict of str to pathlib.Path or list
+        ``markdown``, ``csv``, ``json`` and ``plots``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md = out_dir / "table.md"
+    text = markdown_table(rows)
+    if command:
+        text = f"Made by `{command}`\n\n" + text
+    md.write_text(text)
+    cp = out_dir / "table.csv"
+    write_csv(rows, cp)
+    jp = out_dir / "results.json"
+    jp.write_text(json.dumps([_json_row(r) for r in rows], indent=1, allow_nan=True) + "\n")
+    pngs = plot_histories(rows, out_dir) if plots else []
+    return {"markdown": md, "csv": cp, "json": jp, "plots": pngs}
+
+
+def _json_row(r):
+    from .result import _jsonable
+
+    out = {k: _jsonable(v) for k, v in r.items() if k != "history"}
+    out["history_points"] = len(r.get("history") or [])
+    return out

@@ -1,0 +1,198 @@
+"""Problem: a CasADi NLP built once by a stage builder, solver-agnostic.
+
+.. math::
+
+    \\min_x f(x; p) \\quad \\text{s.t.} \\quad lbg \\le g(x; p) \\le ubg,
+    \\quad lbx \\le x \\le ubx
+
+A Problem holds the symbols, the bounds, the initial point, the parameter
+value and the named blocks of ``x``. It evaluates its own objective and
+constraint violation, so that every back-end's Result is judged the same way.
+It knows nothing of solvers.
+"""
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .errors import ProblemError
+
+
+@dataclass
+class Block:
+    """A named slice of the decision vector, reshaped column-major like CasADi."""
+
+    start: int
+    stop: int
+    shape: tuple
+
+    def take(self, x):
+        """The block's values of ``x`` with ``shape`` (column-major, as CasADi)."""
+        return np.asarray(x)[self.start:self.stop].reshape(self.shape, order="F")
+
+
+@dataclass
+class Problem:
+    """A stage's NLP.
+
+    Parameters
+    ----------
+    stage : str
+        ``"closest_flat"``, ``"mves"``, ``"weights"`` ...
+    x : casadi.MX or casadi.SX, (n, 1)
+        Decision vector.
+    f : casadi expression, scalar
+        Objective.
+    g : casadi expression, (m, 1)
+        Constraints (may be empty).
+    lbx, ubx : (n,) float arrays
+    lbg, ubg : (m,) float arrays
+    x0 : (n,) float array
+        Initial point.
+    p : casadi symbol, (k, 1), optional
+        Parameters; ``p_value`` (k,) their numeric value.
+    blocks : dict of str to Block
+    inputs : dict of str to ndarray
+        The builder's input arrays (what a problem file stores).
+    options : dict
+        The builder's options (JSON-ready).
+    metrics : callable, optional
+        ``metrics(x) -> dict`` of stage-defined quality numbers (E_RMS ...).
+    """
+
+    stage: str
+    x: object
+    f: object
+    g: object
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    x0: np.ndarray
+    p: object = None
+    p_value: np.ndarray = None
+    blocks: dict = field(default_factory=dict)
+    inputs: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)
+    metrics: object = None
+    name: str = ""
+
+    def __post_init__(self):
+        sym = type(self.x)
+        if self.p is None:
+            self.p = sym.sym("p", 0, 1)
+            self.p_value = np.zeros(0)
+        if self.g is None or (hasattr(self.g, "numel") and self.g.numel() == 0):
+            self.g = sym(0, 1)
+        n, m = self.n, self.m
+        self.lbx = _vec(self.lbx, n, "lbx", -np.inf)
+        self.ubx = _vec(self.ubx, n, "ubx", np.inf)
+        self.lbg = _vec(self.lbg, m, "lbg", -np.inf)
+        self.ubg = _vec(self.ubg, m, "ubg", np.inf)
+        self.x0 = _vec(self.x0, n, "x0", 0.0)
+        self.p_value = np.asarray(self.p_value, dtype=float).ravel()
+        if self.p_value.size != self.p.numel():
+            raise ProblemError(
+                f"Problem.p_value: expected {self.p.numel()} values, got {self.p_value.size}"
+            )
+        self._fg = ca.Function("fg", [self.x, self.p], [self.f, self.g])
+        self._fun_cache = {}
+
+    @property
+    def n(self):
+        """int: number of decision variables."""
+        return int(self.x.numel())
+
+    @property
+    def m(self):
+        """int: number of constraints."""
+        return int(self.g.numel())
+
+    @property
+    def n_equalities(self):
+        """int: constraints with lbg == ubg."""
+        return int(np.sum(self.lbg == self.ubg))
+
+    def nlp(self):
+        """The ``{'x', 'p', 'f', 'g'}`` dict for ``casadi.nlpsol``."""
+        return {"x": self.x, "p": self.p, "f": self.f, "g": self.g}
+
+    def function(self, kind):
+        """A CasADi Function of (x, p), built once per kind and cached.
+
+        Parameters
+        ----------
+        kind : str
+            ``"f"``, ``"g"``, ``"grad_f"`` (gradient, (n,1)) or ``"jac_g"`` ((m, n)),
+            made by ``Function.factory`` from the same expressions the solvers see.
+        """
+        if kind not in self._fun_cache:
+            base = ca.Function(
+                "nlp", [self.x, self.p], [self.f, self.g], ["x", "p"], ["f", "g"]
+            )
+            name = {"f": "f", "g": "g", "grad_f": "grad:f:x", "jac_g": "jac:g:x"}.get(kind)
+            if name is None:
+                raise ProblemError(f"Problem.function: unknown kind {kind!r}")
+            self._fun_cache[kind] = base.factory(kind, ["x", "p"], [name])
+        return self._fun_cache[kind]
+
+    def _check_x(self, x):
+        x = np.asarray(x, dtype=float).ravel()
+        if x.size != self.n:
+            raise ProblemError(
+                f"{self.stage}: x has {x.size} entries, the problem has {self.n} variables"
+            )
+        return x
+
+    def evaluate(self, x):
+        """Objective ``f(x; p)`` computed by the Problem (float; NaN stays NaN)."""
+        f, _ = self._fg(self._check_x(x), self.p_value)
+        return float(f)
+
+    def constraints(self, x):
+        """Constraint values ``g(x; p)``, (m,) float array."""
+        _, g = self._fg(self._check_x(x), self.p_value)
+        return np.asarray(g, dtype=float).ravel()
+
+    def constraint_violation(self, x):
+        """Max-norm of the violation of bounds and constraints at ``x`` (0 when feasible)."""
+        x = self._check_x(x)
+        g = self.constraints(x)
+        v = 0.0
+        if self.n:
+            v = max(v, float(np.max(np.maximum(self.lbx - x, 0.0), initial=0.0)))
+            v = max(v, float(np.max(np.maximum(x - self.ubx, 0.0), initial=0.0)))
+        if self.m:
+            v = max(v, float(np.max(np.maximum(self.lbg - g, 0.0), initial=0.0)))
+            v = max(v, float(np.max(np.maximum(g - self.ubg, 0.0), initial=0.0)))
+        if not np.isfinite(g).all():
+            return float("inf")
+        return v
+
+    def unpack(self, x):
+        """Dict of named blocks of ``x``."""
+        x = self._check_x(x)
+        return {k: b.take(x) for k, b in self.blocks.items()}
+
+    def stage_metrics(self, x):
+        """Stage-defined quality numbers at ``x`` (empty dict if the stage has none)."""
+        return dict(self.metrics(self._check_x(x))) if self.metrics else {}
+
+    def describe(self):
+        """One line: stage, sizes."""
+        return (
+            f"{self.stage} problem {self.name}: {self.n} variables, {self.m} constraints "
+            f"({self.n_equalities} equalities)"
+        )
+
+
+def _vec(v, n, name, default):
+    if v is None:
+        return np.full(n, default, dtype=float)
+    v = np.asarray(v, dtype=float).ravel()
+    if v.size == 1 and n != 1:
+        v = np.full(n, float(v[0]))
+    if v.size != n:
+        raise ProblemError(f"Problem.{name}: expected {n} values, got {v.size}")
+    return v

@@ -1,0 +1,118 @@
+"""One result type for every solver back-end, and the shared status vocabulary."""
+
+import enum
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class Status(str, enum.Enum):
+    """Outcome of a solve, the same words for every back-end."""
+
+    SUCCESS = "success"
+    ACCEPTABLE = "acceptable"
+    ITERATION_LIMIT = "iteration_limit"
+    TIME_LIMIT = "time_limit"
+    INFEASIBLE = "infeasible"
+    NUMERICAL_TROUBLE = "numerical_trouble"
+    ERROR = "error"
+
+    @property
+    def ok(self):
+        """True for success and acceptable: the point can be used as a solution."""
+        return self in (Status.SUCCESS, Status.ACCEPTABLE)
+
+
+@dataclass
+class Result:
+    """What a back-end returns for one solve of one Problem.
+
+    ``objective`` and ``constraint_violation`` are recomputed by the Problem
+    at ``x``, never copied from the solver's own report.
+
+    Parameters
+    ----------
+    x : (n,) float array
+        The final point (the best point seen when the solver stopped early).
+    objective : float
+        ``problem.evaluate(x)``.
+    constraint_violation : float
+        ``problem.constraint_violation(x)`` (max-norm of bound and constraint
+        violation).
+    status : Status
+    solver : str
+        Back-end name, e.g. ``"ipopt"`` or ``"nlopt:LD_SLSQP"``.
+    native_status : str or int
+        The solver's own return code.
+    message : str
+        The solver's own message (or the reason for ``Status.ERROR``).
+    iterations, evaluations : int
+        Iterations, and objective evaluations (gradient evaluations in
+        ``gradient_evaluations``).
+    seconds : float
+        Wall time of the solve (excluding building the solver).
+    options : dict
+        Options used.
+    history : list of (seconds, objective) pairs
+        Per-iteration objective, for plots (may be empty).
+    """
+
+    x: np.ndarray
+    objective: float
+    constraint_violation: float
+    status: Status
+    solver: str
+    native_status: object = None
+    message: str = ""
+    iterations: int = 0
+    evaluations: int = 0
+    gradient_evaluations: int = 0
+    seconds: float = 0.0
+    build_seconds: float = 0.0
+    options: dict = field(default_factory=dict)
+    history: list = field(default_factory=list)
+
+    @property
+    def ok(self):
+        """True when the status is success or acceptable."""
+        return Status(self.status).ok
+
+    def summary(self):
+        """JSON-ready dict of everything but ``x``."""
+        return {
+            "solver": self.solver,
+            "status": Status(self.status).value,
+            "native_status": _jsonable(self.native_status),
+            "message": self.message,
+            "objective": float(self.objective),
+            "constraint_violation": float(self.constraint_violation),
+            "iterations": int(self.iterations),
+            "evaluations": int(self.evaluations),
+            "gradient_evaluations": int(self.gradient_evaluations),
+            "seconds": float(self.seconds),
+            "build_seconds": float(self.build_seconds),
+            "options": {k: _jsonable(v) for k, v in self.options.items()},
+        }
+
+    def to_json(self, include_x=True):
+        """The result as a JSON string (``x`` and history included by default)."""
+        d = self.summary()
+        if include_x:
+            d["x"] = [float(v) for v in np.asarray(self.x).ravel()]
+            d["history"] = [[float(t), float(f)] for t, f in self.history]
+        return json.dumps(d, indent=1)
+
+
+def _jsonable(v):
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    if isinstance(v, (str, int, float, bool)) or v is None:
+        return v
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(u) for u in v]
+    if isinstance(v, dict):
+        return {str(k): _jsonable(u) for k, u in v.items()}
+    return str(v)

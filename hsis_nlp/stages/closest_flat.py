@@ -1,0 +1,213 @@
+"""Stage 2: the closest (H-1)-flat, a CasADi NLP with z eliminated in closed form.
+
+.. math::
+
+    E(p, B) = \\sum_i \\min_z \\| V_i (p + B z) - y_i \\|^2
+            = \\sum_i \\| (I - \\Pi_i)(V_i p - y_i) \\|^2,
+    \\qquad \\Pi_i = M_i (M_i^T M_i)^{-1} M_i^T,\\; M_i = V_i B
+
+(variable projection). The gauge (any change of basis of B, any shift of p
+along B) is fixed by a linear chart of the Grassmannian: ``H-1`` rows ``J``
+of ``B`` (the best-conditioned rows of the initial basis, by pivoted QR)
+are pinned to the identity and ``p[J] = 0``; the decision vector is the
+remaining entries ``[p_free, B_free]`` (column-major), ``(12P-H+1) H``
+values, unconstrained. The per-vertex term is one SX Function mapped over
+the vertices, so the expression graph does not grow with N.
+"""
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from ..bilinear import flat_coordinates, reconstruct
+from ..errors import ProblemError
+from ..problem import Block, Problem
+from .per_vertex import homogeneous, stacked_positions
+
+
+def pca_flat(x, n_handles):
+    """Initial flat from PCA of the Stage-1 transformations.
+
+    Parameters
+    ----------
+    x : (N, 12P) float array
+        Per-vertex transformations.
+    n_handles : int
+        H; the flat has dimension H-1.
+
+    Returns
+    -------
+    (12P, H) float array
+        ``[p, B]``: the mean and the H-1 leading principal directions.
+    """
+    mean = x.mean(axis=0)
+    _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
+    return np.column_stack([mean, vt[: n_handles - 1].T])
+
+
+class FlatChart:
+    """Linear chart of the flats near an initial ``[p, B]``.
+
+    Parameters
+    ----------
+    W0 : (12P, H) float array
+        ``[p, B]`` of the flat the chart is centred on.
+    """
+
+    def __init__(self, W0):
+        W0 = np.asarray(W0, dtype=float)
+        self.n_rows, self.H = W0.shape
+        k = self.H - 1
+        _, _, piv = scipy.linalg.qr(W0[:, 1:].T, pivoting=True, mode="economic")
+        self.pinned = np.sort(piv[:k])
+        free = np.ones(self.n_rows, bool)
+        free[self.pinned] = False
+        self.free = np.where(free)[0]
+
+    @property
+    def n(self):
+        """Number of chart coordinates, ``(12P - H + 1) H``."""
+        return self.free.size * self.H
+
+    def to_x(self, W):
+        """Chart coordinates of the flat ``[p, B]`` (any gauge). (12P, H) -> (n,)."""
+        W = np.asarray(W, dtype=float)
+        B = W[:, 1:]
+        BJ = B[self.pinned]
+        if np.linalg.cond(BJ) > 1e12:
+            raise ProblemError(
+                "closest flat: the flat is outside the chart (its pinned rows are "
+                "singular); rebuild the problem from this flat"
+            )
+        B2 = np.linalg.solve(BJ.T, B.T).T
+        p2 = W[:, 0] - B2 @ W[self.pinned, 0]
+        return np.column_stack([p2, B2])[self.free].ravel(order="F")
+
+    def to_W(self, x):
+        """``[p, B]`` (12P, H) of chart coordinates ``x`` (n,)."""
+        W = np.zeros((self.n_rows, self.H))
+        W[self.free] = np.asarray(x, dtype=float).reshape(self.free.size, self.H, order="F")
+        W[self.pinned, 1:] = np.eye(self.H - 1)
+        return W
+
+    def to_W_symbolic(self, x):
+        """The same map on a CasADi symbol (linear: a selection plus a constant)."""
+        nf = self.free.size
+        S = ca.DM(ca.Sparsity.triplet(self.n_rows, nf, list(self.free), list(range(nf))),
+                  np.ones(nf))
+        C = np.zeros((self.n_rows, self.H))
+        C[self.pinned, 1:] = np.eye(self.H - 1)
+        return ca.mtimes(S, ca.reshape(x, nf, self.H)) + ca.DM(C)
+
+
+def _vertex_term(P3, H, ridge):
+    """SX Function: (g = vec(V_i W) (3P*H,), y_i (3P,)) -> squared distance to the flat."""
+    g = ca.SX.sym("g", P3 * H)
+    y = ca.SX.sym("y", P3)
+    G = ca.reshape(g, P3, H)
+    M = G[:, 1:]
+    r = G[:, 0] - y
+    MtM = ca.mtimes(M.T, M)
+    Mtr = ca.mtimes(M.T, r)
+    MtM = MtM + ridge * ca.trace(MtM) * ca.SX.eye(H - 1)
+    z = -ca.solve(MtM, Mtr)
+    res = r + ca.mtimes(M, z)
+    return ca.Function("flat_term", [g, y], [ca.sumsqr(res)])
+
+
+def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="serial"):
+    """Build the closest-flat NLP.
+
+    Parameters
+    ----------
+    rest : (N, 3) float array
+        Rest positions (normalised).
+    poses : (P, N, 3) float array
+        Deformed positions (normalised the same way).
+    n_handles : int
+        H >= 2; the flat has dimension H-1.
+    W0 : (12P, H) float array
+        Initial flat ``[p, B]`` (e.g. :func:`pca_flat`); also centres the chart.
+    ridge : float
+        Relative ridge on each ``M_i^T M_i`` (keeps degenerate vertices finite).
+    parallel : str
+        CasADi map parallelisation, ``"serial"`` or ``"thread"``.
+
+    Returns
+    -------
+    Problem
+        stage ``"closest_flat"``; ``x`` = chart coordinates; blocks ``p_free``,
+        ``B_free``; metrics give ``e_rms`` (normalised units, as the
+        evaluator) and ``energy``. ``problem.chart`` converts to ``[p, B]``;
+        ``problem.structure`` describes the bilinear least-squares form for
+        the alternating back-end.
+    """
+    rest = np.asarray(rest, dtype=float)
+    poses = np.asarray(poses, dtype=float)
+    P, N, _ = poses.shape
+    H = int(n_handles)
+    W0 = np.asarray(W0, dtype=float)
+    if W0.shape != (12 * P, H):
+        raise ProblemError(
+            f"closest flat: W0 must be (12P, H) = ({12 * P}, {H}), got {W0.shape}"
+        )
+    if H < 2:
+        raise ProblemError(f"closest flat: n_handles must be >= 2, got {H}")
+    vb = homogeneous(rest)
+    Y = stacked_positions(poses)
+    P3 = 3 * P
+    chart = FlatChart(W0)
+    x = ca.MX.sym("x", chart.n)
+    W = chart.to_W_symbolic(x)
+    # G_all^T (3P*H, N): column i is vec(V_i W) (column-major over (r, h))
+    GT = ca.mtimes(ca.reshape(W, 4, P3 * H).T, ca.DM(vb.T))
+    term = _vertex_term(P3, H, ridge)
+    mapped = term.map("flat_terms", parallel, N, [], [0]) if parallel != "serial" else \
+        term.map("flat_terms", "serial", N, [], [0])
+    f = mapped(GT, ca.DM(Y.T))
+    nf = chart.free.size
+    blocks = {
+        "p_free": Block(0, nf, (nf,)),
+        "B_free": Block(nf, chart.n, (nf, H - 1)),
+    }
+
+    def metrics(xv):
+        Wv = chart.to_W(xv)
+        z, res = flat_coordinates(Wv, vb, Y)
+        C = np.column_stack([np.ones(N), z])
+        rec = reconstruct(Wv, C, vb).reshape(N, P, 3).transpose(1, 0, 2)
+        return {"energy": float((res ** 2).sum()), "e_rms": _e_rms_normalised(poses, rec)}
+
+    prob = Problem(
+        stage="closest_flat",
+        x=x,
+        f=f,
+        g=None,
+        lbx=None,
+        ubx=None,
+        lbg=None,
+        ubg=None,
+        x0=chart.to_x(W0),
+        blocks=blocks,
+        inputs={"rest": rest, "poses": poses, "W0": W0},
+        options={"n_handles": H, "ridge": ridge},
+        metrics=metrics,
+        name=f"H={H}",
+    )
+    prob.chart = chart
+    prob.structure = {
+        "kind": "flat_bilinear_lsq",
+        "vb": vb,
+        "Y": Y,
+        "n_handles": H,
+        "to_x": chart.to_x,
+        "to_W": chart.to_W,
+    }
+    return prob
+
+
+def _e_rms_normalised(gt, rec):
+    """E_RMS of positions already in normalised units (per-pose centring, x1000)."""
+    a = gt - gt.mean(axis=1, keepdims=True)
+    b = rec - rec.mean(axis=1, keepdims=True)
+    return float(1000.0 * np.linalg.norm(a - b) / np.sqrt(a.size))

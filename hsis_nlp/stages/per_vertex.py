@@ -1,0 +1,131 @@
+"""Stage 1: per-vertex transformations over the one-ring.
+
+For each vertex ``i`` with ring ``R(i) = {i} u N(i)``,
+
+.. math:: x_i = \\arg\\min_x \\sum_{j \\in R(i)} \\| V_j x - y_j \\|^2 ,
+
+which separates into ``3P`` independent 4-unknown least-squares problems that
+share one 4x4 normal matrix :math:`G_i = \\sum_{j \\in R(i)} \\bar v_j \\bar v_j^T`.
+All vertices are solved at once (batched 4x4 solves, no Python loop).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+
+@dataclass
+class PerVertexTransforms:
+    """Stage-1 result.
+
+    Attributes
+    ----------
+    x : (N, 12P) float array
+        ``x[i, 12p + 4r + c] = T_{i,p}[r, c]``.
+    residual : (N,) float array
+        RMS residual of the ring fit of each vertex.
+    sigma_min : (N,) float array
+        Smallest singular value of the ring's centred rest positions (scaled
+        by the largest): near 0 means a degenerate (planar or collinear) ring.
+    degenerate : (N,) bool array
+        Vertices whose ring was enlarged or regularised.
+    """
+
+    x: np.ndarray
+    residual: np.ndarray
+    sigma_min: np.ndarray
+    degenerate: np.ndarray
+
+
+def stacked_positions(poses):
+    """Stacked deformed positions ``y_i``.
+
+    Parameters
+    ----------
+    poses : (P, N, 3) float array
+
+    Returns
+    -------
+    (N, 3P) float array
+        ``Y[i, 3p + r] = poses[p, i, r]`` (pose-major, DESIGN.md notation).
+    """
+    P, N, _ = poses.shape
+    return np.ascontiguousarray(np.asarray(poses).transpose(1, 0, 2).reshape(N, 3 * P))
+
+
+def homogeneous(rest):
+    """``vbar_i = [v_i; 1]`` for every vertex: (N, 3) -> (N, 4)."""
+    return np.hstack([rest, np.ones((rest.shape[0], 1))])
+
+
+def _ring_sigma(A, vb):
+    """Smallest/largest singular value of each ring's centred rest positions."""
+    cnt = np.asarray(A.sum(axis=1)).ravel()
+    outer = (vb[:, :, None] * vb[:, None, :]).reshape(len(vb), 16)
+    G = (A @ outer).reshape(-1, 4, 4)
+    mean = G[:, :3, 3] / cnt[:, None]
+    C = G[:, :3, :3] / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    ev = np.linalg.eigvalsh(C)
+    ev = np.clip(ev, 0.0, None)
+    return G, np.sqrt(ev[:, 0] / np.maximum(ev[:, 2], 1e-300))
+
+
+def per_vertex_transforms(rest, poses, adjacency, degenerate_tol=1e-3, ridge=1e-9):
+    """Best affine transformation per vertex and pose over its one-ring.
+
+    Parameters
+    ----------
+    rest : (N, 3) float array
+        Rest positions (normalised coordinates advised).
+    poses : (P, N, 3) float array
+        Deformed positions.
+    adjacency : (N, N) scipy sparse matrix
+        One-ring adjacency (symmetric, no diagonal).
+    degenerate_tol : float
+        A ring whose relative smallest singular value is below this is
+        degenerate; its ring is enlarged to the two-ring and, if still
+        degenerate, regularised towards the mean transformation.
+    ridge : float
+        Relative Tikhonov term added to every 4x4 normal matrix.
+
+    Returns
+    -------
+    PerVertexTransforms
+    """
+    rest = np.asarray(rest, dtype=float)
+    poses = np.asarray(poses, dtype=float)
+    P, N, _ = poses.shape
+    vb = homogeneous(rest)
+    Y = stacked_positions(poses)
+    A = (sp.csr_matrix(adjacency, dtype=float) + sp.identity(N, format="csr")).tocsr()
+    A.data[:] = 1.0
+    G, sigma = _ring_sigma(A, vb)
+    degenerate = sigma < degenerate_tol
+    if degenerate.any():
+        # enlarge the ring of the degenerate vertices to their two-ring
+        A2 = (A @ A).tocsr()
+        A2.data[:] = 1.0
+        rows = np.where(degenerate)[0]
+        D = sp.diags(degenerate.astype(float))
+        A = (A - D @ A + D @ A2).tocsr()
+        A.eliminate_zeros()
+        A.data[:] = 1.0
+        G, sigma2 = _ring_sigma(A, vb)
+        sigma = np.where(degenerate, sigma2, sigma)
+    R = (A @ (vb[:, :, None] * Y[:, None, :]).reshape(N, -1)).reshape(N, 4, 3 * P)
+    scale = np.trace(G, axis1=1, axis2=2)[:, None, None]
+    reg = ridge * scale * np.eye(4)
+    still = sigma < degenerate_tol
+    if still.any():
+        # pull the linear part of still-degenerate rings towards identity-free
+        # minimum norm: a stronger ridge keeps the solve finite
+        reg = reg + (still * 1e-3)[:, None, None] * scale * np.eye(4)
+    T = np.linalg.solve(G + reg, R)  # (N, 4, 3P)
+    x = np.ascontiguousarray(T.transpose(0, 2, 1).reshape(N, 12 * P))
+    # ring residual: sum_j ||Y_j - T^T vb_j||^2 = sum ||Y_j||^2 - 2 tr(T^T R) + tr(T^T G T)
+    yy = A @ (Y ** 2).sum(axis=1)
+    res = yy - 2 * np.einsum("nck,nck->n", T, R) + np.einsum("nck,ncd,ndk->n", T, G, T)
+    cnt = np.asarray(A.sum(axis=1)).ravel()
+    residual = np.sqrt(np.maximum(res, 0.0) / (cnt * 3 * P))
+    return PerVertexTransforms(x, residual, sigma, degenerate)

@@ -1,0 +1,187 @@
+"""Stage 4: per-vertex weights for fixed handles, a batched convex QP.
+
+.. math:: w_i = \\arg\\min_{w \\ge 0,\\ 1^T w = 1} \\| V_i X w - y_i \\|^2
+
+:func:`solve_weights` solves all vertices at once with a vectorised primal
+active-set method (every vertex takes one active-set step per sweep; each
+step is one batched (H+1) x (H+1) KKT solve). :func:`weights_problem`
+writes the same QP as one block-sparse CasADi NLP for the generic back-ends.
+"""
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from ..bilinear import vertex_matrices
+from ..errors import ProblemError
+from ..problem import Block, Problem
+from .per_vertex import homogeneous, stacked_positions
+
+
+def project_to_simplex(w):
+    """Euclidean projection of each row onto the probability simplex.
+
+    Parameters
+    ----------
+    w : (N, H) float array
+
+    Returns
+    -------
+    (N, H) float array
+    """
+    N, H = w.shape
+    u = -np.sort(-w, axis=1)
+    css = np.cumsum(u, axis=1) - 1.0
+    idx = np.arange(1, H + 1)
+    cond = u - css / idx > 0
+    rho = H - 1 - np.argmax(cond[:, ::-1], axis=1)
+    theta = css[np.arange(N), rho] / (rho + 1)
+    return np.maximum(w - theta[:, None], 0.0)
+
+
+def solve_weights(G, Y, w0=None, max_sweeps=None, tol=1e-12):
+    """Batched simplex-constrained least squares.
+
+    Parameters
+    ----------
+    G : (N, 3P, H) float array
+        ``V_i X`` for every vertex.
+    Y : (N, 3P) float array
+        Targets ``y_i``.
+    w0 : (N, H) float array, optional
+        Warm start (projected onto the simplex); default uniform.
+    max_sweeps : int, optional
+        Default ``4 H + 10``.
+    tol : float
+        Relative tolerance on the KKT multipliers.
+
+    Returns
+    -------
+    w : (N, H) float array
+    sweeps : int
+    converged : (N,) bool array
+    """
+    N, _, H = G.shape
+    Q = np.einsum("nrh,nrk->nhk", G, G, optimize=True)
+    q = np.einsum("nrh,nr->nh", G, Y, optimize=True)
+    scale = np.maximum(np.trace(Q, axis1=1, axis2=2) / H, 1e-300)
+    w = project_to_simplex(np.full((N, H), 1.0 / H) if w0 is None else np.asarray(w0, float))
+    free = w > 0
+    done = np.zeros(N, bool)
+    max_sweeps = max_sweeps or 4 * H + 10
+    eye = np.eye(H)
+    sweeps = 0
+    for sweeps in range(1, max_sweeps + 1):
+        act = np.where(~done)[0]
+        if act.size == 0:
+            break
+        Qa, qa, fa, wa = Q[act], q[act], free[act], w[act]
+        n = act.size
+        K = np.zeros((n, H + 1, H + 1))
+        m = fa[:, :, None] & fa[:, None, :]
+        K[:, :H, :H] = np.where(m, Qa, 0.0) + np.where(~fa, 1.0, 0.0)[:, :, None] * eye
+        K[:, :H, H] = fa
+        K[:, H, :H] = fa
+        K[:, :H, :H] += 1e-13 * scale[act, None, None] * eye * fa[:, :, None]
+        rhs = np.zeros((n, H + 1))
+        rhs[:, :H] = np.where(fa, qa, 0.0)
+        rhs[:, H] = 1.0
+        sol = np.linalg.solve(K, rhs[..., None])[..., 0]
+        cand = np.where(fa, sol[:, :H], 0.0)
+        neg = fa & (cand < 0)
+        blocked = neg.any(axis=1)
+        # vertices whose candidate is infeasible: step to the boundary, fix the blocking index
+        if blocked.any():
+            bi = np.where(blocked)[0]
+            wb, cb, nb = wa[bi], cand[bi], neg[bi]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(nb, wb / (wb - cb), np.inf)
+            j = np.argmin(ratio, axis=1)
+            alpha = np.clip(ratio[np.arange(bi.size), j], 0.0, 1.0)
+            wn = wb + alpha[:, None] * (cb - wb)
+            wn[np.arange(bi.size), j] = 0.0
+            wn = np.maximum(wn, 0.0)
+            fb = fa[bi] & (wn > 0)
+            wa[bi] = wn / wn.sum(axis=1, keepdims=True)
+            fa[bi] = fb
+        # vertices whose candidate is feasible: take it, then check the multipliers
+        ok = np.where(~blocked)[0]
+        if ok.size:
+            wa[ok] = cand[ok]
+            g = np.einsum("nhk,nk->nh", Qa[ok], wa[ok]) - qa[ok]
+            gf = np.where(fa[ok], g, 0.0).sum(axis=1) / fa[ok].sum(axis=1)
+            lam = np.where(fa[ok], np.inf, g - gf[:, None])
+            j = np.argmin(lam, axis=1)
+            lmin = lam[np.arange(ok.size), j]
+            release = lmin < -tol * scale[act[ok]]
+            fo = fa[ok]
+            fo[np.where(release)[0], j[release]] = True
+            fa[ok] = fo
+            done[act[ok[~release]]] = True
+        w[act], free[act] = wa, fa
+    return np.maximum(w, 0.0), sweeps, done
+
+
+def weights_problem(rest, poses, handles, w0=None):
+    """The weights QP for all vertices as one block-sparse CasADi NLP.
+
+    Parameters
+    ----------
+    rest : (N, 3) float array
+    poses : (P, N, 3) float array
+    handles : (12P, H) float array
+        Handle points ``X``.
+    w0 : (N, H) float array, optional
+        Initial weights (default uniform).
+
+    Returns
+    -------
+    Problem
+        stage ``"weights"``; x = ``vec(W^T)`` (vertex-major, H per vertex);
+        ``N`` equality constraints ``1^T w_i = 1``; bounds ``w >= 0``;
+        objective ``sum_i ||V_i X w_i - y_i||^2``; metrics give ``e_rms``.
+    """
+    rest = np.asarray(rest, float)
+    poses = np.asarray(poses, float)
+    handles = np.asarray(handles, float)
+    P, N, _ = poses.shape
+    if handles.ndim != 2 or handles.shape[0] != 12 * P:
+        raise ProblemError(f"weights: handles must be (12P, H) = ({12 * P}, H), got {handles.shape}")
+    H = handles.shape[1]
+    vb = homogeneous(rest)
+    Y = stacked_positions(poses)
+    G = vertex_matrices(handles, vb)
+    Q = np.einsum("nrh,nrk->nhk", G, G)
+    q = np.einsum("nrh,nr->nh", G, Y)
+    c = float((Y ** 2).sum())
+    Qbd = sp.block_diag(list(Q), format="csc")
+    x = ca.MX.sym("w", N * H)
+    Qdm = ca.DM(ca.Sparsity(N * H, N * H, Qbd.indptr.tolist(), Qbd.indices.tolist()), Qbd.data)
+    f = ca.dot(x, ca.mtimes(Qdm, x)) - 2 * ca.dot(ca.DM(q.ravel()), x) + c
+    S = sp.kron(sp.identity(N), np.ones((1, H)), format="csc")
+    Sdm = ca.DM(ca.Sparsity(N, N * H, S.indptr.tolist(), S.indices.tolist()), S.data)
+    g = ca.mtimes(Sdm, x)
+    w0 = np.full((N, H), 1.0 / H) if w0 is None else np.asarray(w0, float)
+
+    def metrics(xv):
+        from .closest_flat import _e_rms_normalised
+
+        rec = np.einsum("nrh,nh->nr", G, xv.reshape(N, H)).reshape(N, P, 3).transpose(1, 0, 2)
+        return {"e_rms": _e_rms_normalised(poses, rec)}
+
+    return Problem(
+        stage="weights",
+        x=x,
+        f=f,
+        g=g,
+        lbx=np.zeros(N * H),
+        ubx=np.full(N * H, np.inf),
+        lbg=np.ones(N),
+        ubg=np.ones(N),
+        x0=w0.ravel(),
+        blocks={"weights": Block(0, N * H, (H, N))},
+        inputs={"rest": rest, "poses": poses, "handles": handles, "w0": w0},
+        options={},
+        metrics=metrics,
+        name=f"N={N},H={H}",
+    )

@@ -1,0 +1,116 @@
+"""skin(): accuracy on synthetic ground truth, errors, determinism; `hsis skin` files."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from hsis_nlp import HsisError, load_rig, skin
+from hsis_nlp.cli import main
+from hsis_nlp.metrics import e_rms
+from hsis_nlp.synthetic import make_animation, write_animation
+
+
+@pytest.fixture(scope="module")
+def small():
+    return make_animation(n_handles=4, n_poses=5, shape="tube", resolution=10, seed=3)
+
+
+@pytest.fixture(scope="module")
+def skinned(small):
+    return skin(small.rest, small.poses, small.faces, handles=4,
+                flat_options={"max_iter": 3000, "tol": 1e-14})
+
+
+def test_synthetic_ground_truth_is_recovered(small, skinned):
+    rig, report = skinned
+    assert report["e_rms"] <= 1e-3
+    assert e_rms(small.rest, small.poses, rig.reconstruct(small.rest)) == pytest.approx(
+        report["e_rms"])
+    # handles match the ground truth up to a permutation
+    gt = small.rig.transforms.transpose(1, 0, 2, 3).reshape(4, -1)
+    got = rig.transforms.transpose(1, 0, 2, 3).reshape(4, -1)
+    cost = np.linalg.norm(gt[:, None] - got[None], axis=2)
+    r, c = linear_sum_assignment(cost)
+    assert cost[r, c].max() < 1e-2 * np.linalg.norm(gt, axis=1).max()
+    # weights are on the simplex
+    assert rig.weights.min() >= 0
+    np.testing.assert_allclose(rig.weights.sum(axis=1), 1.0, atol=1e-9)
+
+
+def test_report_contents(skinned):
+    _, report = skinned
+    for stage in ("per_vertex", "closest_flat", "mves", "weights", "refine"):
+        assert report["stages"][stage]["seconds"] >= 0
+    assert report["flat_lower_bound_e_rms"] >= 0
+    assert report["stages"]["mves"]["status"] in ("success", "acceptable")
+    assert "casadi" in report["versions"]
+    json.dumps(report)  # JSON-ready
+
+
+def test_refinement_does_not_increase_the_error(small):
+    kw = dict(handles=3, flat_options={"max_iter": 30})
+    _, plain = skin(small.rest, small.poses, small.faces, refine=False, **kw)
+    _, refined = skin(small.rest, small.poses, small.faces, refine=True, **kw)
+    assert refined["e_rms"] <= plain["e_rms"] + 1e-12
+    assert "refine" not in plain["stages"]
+
+
+def test_deterministic(small):
+    kw = dict(handles=3, flat_options={"max_iter": 20}, refine_max_iter=3)
+    a, _ = skin(small.rest, small.poses, small.faces, **kw)
+    b, _ = skin(small.rest, small.poses, small.faces, **kw)
+    np.testing.assert_array_equal(a.weights, b.weights)
+    np.testing.assert_array_equal(a.transforms, b.transforms)
+
+
+@pytest.mark.parametrize("handles, pattern", [
+    (1, "at least 2 handles"),
+    (10 ** 6, "vertices; use at most"),
+    (17, r"degenerate; use H <= 15"),
+])
+def test_bad_handle_counts(small, handles, pattern):
+    with pytest.raises(HsisError, match=pattern):
+        skin(small.rest, small.poses, small.faces, handles=handles)
+
+
+def test_static_animation_is_refused(small):
+    poses = np.repeat(small.rest[None], 3, axis=0)
+    with pytest.raises(HsisError, match="static animation"):
+        skin(small.rest, poses, small.faces, handles=3)
+
+
+def test_nan_and_shape_errors(small):
+    poses = small.poses.copy()
+    poses[0, 5, 1] = np.nan
+    with pytest.raises(HsisError, match="NaN"):
+        skin(small.rest, poses, small.faces, handles=3)
+    with pytest.raises(HsisError, match="same vertices"):
+        skin(small.rest, small.poses[:, :-1], small.faces, handles=3)
+
+
+def test_cli_skin_writes_rig_and_report(tmp_path, small, capsys):
+    paths = write_animation(tmp_path / "anim", small)
+    out = tmp_path / "out"
+    code = main(["skin", str(paths.rest), str(tmp_path / "anim" / "poses"), "-H", "4",
+                 "-o", str(out), "--write-poses", "-q", "--flat-option", "max_iter=3000", "--flat-option", "tol=1e-14"])
+    assert code == 0
+    rig = load_rig(out / "rig.npz")
+    rep = json.loads((out / "report.json").read_text())
+    assert rig.weights.shape == (small.rest.shape[0], 4)
+    assert rep["e_rms"] <= 1e-3
+    assert len(list((out / "poses").glob("*.obj"))) == small.poses.shape[0]
+    assert "E_RMS" in capsys.readouterr().out
+    # nothing half-written is left beside OUT
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".hsis-")]
+
+
+def test_cli_skin_error_writes_nothing(tmp_path, small, capsys):
+    paths = write_animation(tmp_path / "anim", small)
+    out = tmp_path / "out"
+    code = main(["skin", str(paths.rest), str(tmp_path / "anim" / "poses"), "-H", "1",
+                 "-o", str(out), "-q"])
+    assert code == 2
+    assert "at least 2 handles" in capsys.readouterr().err
+    assert not out.exists()
