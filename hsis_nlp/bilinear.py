@@ -36,10 +36,41 @@ def vertex_matrices(W, vb):
     return (vb @ Wc).reshape(-1, R, H)
 
 
-def flat_coordinates(W, vb, Y, ridge=1e-12):
-    """Closest point of each vertex flat on the flat ``{p + B z}``, ``W = [p, B]``.
+def _gram_terms(W, vb, Y):
+    r"""Per-vertex ``M_i^T M_i``, ``M_i^T r_i`` and ``||r_i||^2`` without forming ``V_i W``.
 
-    .. math:: z_i = -(M_i^T M_i)^{-1} M_i^T (V_i p - y_i), \\quad M_i = V_i B
+    With ``W = [p, B]`` split over the homogeneous column ``c`` into slices
+    ``p_c`` (3P,) and ``B_c`` (3P, H-1), ``M_i = sum_c vbar_ic B_c`` and
+    ``r_i = sum_c vbar_ic p_c - y_i``, so
+
+    .. math:: M_i^T M_i = \sum_{c,d} \bar v_{ic} \bar v_{id} B_c^T B_d, \quad
+              M_i^T r_i = \sum_{c,d} \bar v_{ic} \bar v_{id} B_c^T p_d
+                        - \sum_c \bar v_{ic} B_c^T y_i,
+
+    a few small matrix products instead of N (3P x H) matrices.
+    """
+    N = vb.shape[0]
+    H = W.shape[1]
+    k = H - 1
+    Wt = W.reshape(-1, 4, H)  # (3P, 4, H)
+    Pc = Wt[:, :, 0]  # (3P, 4): column c is p_c
+    Bc = Wt[:, :, 1:]  # (3P, 4, k)
+    vv = (vb[:, :, None] * vb[:, None, :]).reshape(N, 16)
+    BB = np.einsum("rch,rdk->cdhk", Bc, Bc).reshape(16, k * k)
+    BP = np.einsum("rch,rd->cdh", Bc, Pc).reshape(16, k)
+    PP = (Pc.T @ Pc).reshape(16)
+    MtM = (vv @ BB).reshape(N, k, k)
+    YB = (Y @ Bc.reshape(-1, 4 * k)).reshape(N, 4, k)  # y_i^T B_c
+    Mtr = vv @ BP - np.einsum("nc,nch->nh", vb, YB)
+    rr = vv @ PP - 2 * np.einsum("nc,nc->n", vb, Y @ Pc) + (Y ** 2).sum(axis=1)
+    return MtM, Mtr, rr
+
+
+def flat_coordinates(W, vb, Y, ridge=1e-12):
+    r"""Closest point of each vertex flat on the flat ``{p + B z}``, ``W = [p, B]``.
+
+    .. math:: z_i = -(M_i^T M_i)^{-1} M_i^T (V_i p - y_i), \quad M_i = V_i B,
+    .. math:: e_i = \| V_i (p + B z_i) - y_i \|^2 = \|r_i\|^2 + z_i^T M_i^T r_i
 
     Parameters
     ----------
@@ -51,20 +82,16 @@ def flat_coordinates(W, vb, Y, ridge=1e-12):
     Returns
     -------
     z : (N, H-1) float array
-    residual : (N, 3P) float array
-        ``V_i (p + B z_i) - y_i``.
+    energy : (N,) float array
+        ``e_i`` (from Gram matrices: accurate to about 1e-15 of ``||y_i||^2``;
+        use :func:`reconstruct` for exact residuals).
     """
-    G = vertex_matrices(W, vb)
-    M = G[:, :, 1:]
-    r = G[:, :, 0] - Y
-    Mt = M.transpose(0, 2, 1)
-    MtM = Mt @ M
-    Mtr = (Mt @ r[..., None])[..., 0]
-    tr = np.trace(MtM, axis1=1, axis2=2)[:, None, None]
+    MtM, Mtr, rr = _gram_terms(W, vb, Y)
     k = MtM.shape[1]
-    z = -np.linalg.solve(MtM + ridge * tr * np.eye(k) + 1e-300 * np.eye(k), Mtr[..., None])[..., 0]
-    res = r + (M @ z[..., None])[..., 0]
-    return z, res
+    tr = np.trace(MtM, axis1=1, axis2=2)[:, None, None]
+    z = -np.linalg.solve(MtM + (ridge * tr + 1e-300) * np.eye(k), Mtr[..., None])[..., 0]
+    energy = np.maximum(rr + np.einsum("nh,nh->n", z, Mtr), 0.0)
+    return z, energy
 
 
 def handles_given_coefficients(C, vb, Y, ridge=1e-12):
@@ -107,4 +134,4 @@ def reconstruct(W, C, vb):
 
 def flat_energy(W, vb, Y):
     """``E(p, B) = sum_i min_z ||V_i (p + B z) - y_i||^2`` (float)."""
-    return float((flat_coordinates(W, vb, Y)[1] ** 2).sum())
+    return float(flat_coordinates(W, vb, Y)[1].sum())

@@ -31,7 +31,7 @@ FLAT_DEFAULTS = {
     "alternating": {"max_iter": 200, "tol": 1e-6, "max_time": 60.0},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
 }
-MVES_IPOPT = {"max_iter": 500, "tol": 1e-10}
+MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive"}
 
 
 def normalisation(rest):
@@ -172,17 +172,20 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
     # Stage 1
     t = time.perf_counter()
     adj = one_ring(faces, N)
-    pv = per_vertex_transforms(rest_n, poses_n, adj)
+    pv = per_vertex_transforms(rest_n, poses_n, adj, faces=faces)
     st["per_vertex"] = {
         "seconds": time.perf_counter() - t,
         "degenerate_vertices": int(pv.degenerate.sum()),
+        "normal_augmented_vertices": int(pv.augmented.sum()),
         "median_ring_residual": float(np.median(pv.residual)),
     }
     say("per-vertex", f"{N} vertices, {int(pv.degenerate.sum())} degenerate rings enlarged")
 
     # Stage 2
     t = time.perf_counter()
-    W0 = pca_flat(pv.x, H)
+    # weighted PCA: a vertex whose ring is fitted well counts more
+    conf = 1.0 / (pv.residual + 1e-3 * float(np.median(pv.residual)) + 1e-15)
+    W0 = pca_flat(pv.x, H, weights=conf)
     flat = closest_flat_problem(rest_n, poses_n, H, W0)
     base = flat_solver.partition(":")[0]
     fopts = dict(FLAT_DEFAULTS.get(base, {}))

@@ -16,7 +16,8 @@ from ..bilinear import flat_coordinates, handles_given_coefficients
 from ..errors import SolverError
 from ..result import Result, Status
 
-DEFAULTS = {"max_iter": 1000, "tol": 1e-8, "max_time": 600.0, "extrapolate": True}
+DEFAULTS = {"max_iter": 1000, "tol": 1e-8, "atol": 1e-15, "max_time": 600.0,
+            "extrapolate": True}
 
 
 def _flag(v):
@@ -29,7 +30,9 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     """Alternating least squares on a problem with a ``flat_bilinear_lsq`` structure.
 
     Options: ``max_iter``, ``tol`` (stop when the relative decrease of one
-    sweep is below it), ``max_time`` (seconds), ``extrapolate``.
+    sweep is below it), ``atol`` (stop when the mean squared residual per
+    coordinate is below it: an exact fit), ``max_time`` (seconds),
+    ``extrapolate``.
     ``callback(iteration, energy)`` is called after every sweep.
     """
     st = getattr(problem, "structure", None)
@@ -47,18 +50,18 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
     t0 = time.perf_counter()
     W = to_W(x0)
-    z, res = flat_coordinates(W, vb, Y)
-    E = float((res ** 2).sum())
+    z, e = flat_coordinates(W, vb, Y)
+    E = float(e.sum())
     hist = [(0.0, E)]
     alpha, status, message, it = 2.0, Status.ITERATION_LIMIT, "iteration limit", 0
     for it in range(1, max_iter + 1):
         Wn = handles_given_coefficients(np.column_stack([np.ones(N), z]), vb, Y)
-        zn, resn = flat_coordinates(Wn, vb, Y)
-        En = float((resn ** 2).sum())
+        zn, en = flat_coordinates(Wn, vb, Y)
+        En = float(en.sum())
         if extrap:
             We = W + alpha * (Wn - W)
-            ze, rese = flat_coordinates(We, vb, Y)
-            Ee = float((rese ** 2).sum())
+            ze, ee = flat_coordinates(We, vb, Y)
+            Ee = float(ee.sum())
             if Ee < En:
                 Wn, zn, En = We, ze, Ee
                 alpha = min(alpha * 1.5, 50.0)
@@ -72,6 +75,9 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
             callback(it, E)
         if not np.isfinite(E):
             status, message = Status.NUMERICAL_TROUBLE, "energy not finite"
+            break
+        if E <= float(opts["atol"]) * Y.size:
+            status, message = Status.SUCCESS, f"exact fit: mean squared residual {E / Y.size:.2e}"
             break
         if dec < tol:
             status, message = Status.SUCCESS, f"relative decrease {dec:.2e} < tol {tol:g}"

@@ -25,8 +25,12 @@ from ..problem import Block, Problem
 from .per_vertex import homogeneous, stacked_positions
 
 
-def pca_flat(x, n_handles):
-    """Initial flat from PCA of the Stage-1 transformations.
+def pca_flat(x, n_handles, weights=None):
+    r"""Initial flat from (weighted) PCA of the Stage-1 transformations.
+
+    .. math:: p = \frac{\sum_i \omega_i x_i}{\sum_i \omega_i}, \qquad
+              B = \text{leading } H-1 \text{ right singular vectors of }
+              [\sqrt{\omega_i} (x_i - p)]_i
 
     Parameters
     ----------
@@ -34,14 +38,17 @@ def pca_flat(x, n_handles):
         Per-vertex transformations.
     n_handles : int
         H; the flat has dimension H-1.
+    weights : (N,) float array, optional
+        Per-vertex confidence (e.g. the inverse ring residual); default equal.
 
     Returns
     -------
     (12P, H) float array
-        ``[p, B]``: the mean and the H-1 leading principal directions.
+        ``[p, B]``.
     """
-    mean = x.mean(axis=0)
-    _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
+    w = np.ones(x.shape[0]) if weights is None else np.asarray(weights, dtype=float)
+    mean = (x * w[:, None]).sum(axis=0) / w.sum()
+    _, _, vt = np.linalg.svd((x - mean) * np.sqrt(w)[:, None], full_matrices=False)
     return np.column_stack([mean, vt[: n_handles - 1].T])
 
 
@@ -173,10 +180,11 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
 
     def metrics(xv):
         Wv = chart.to_W(xv)
-        z, res = flat_coordinates(Wv, vb, Y)
+        z, _ = flat_coordinates(Wv, vb, Y)
         C = np.column_stack([np.ones(N), z])
-        rec = reconstruct(Wv, C, vb).reshape(N, P, 3).transpose(1, 0, 2)
-        return {"energy": float((res ** 2).sum()), "e_rms": _e_rms_normalised(poses, rec)}
+        rec = reconstruct(Wv, C, vb)
+        return {"energy": float(((rec - Y) ** 2).sum()),
+                "e_rms": _e_rms_normalised(poses, rec.reshape(N, P, 3).transpose(1, 0, 2))}
 
     prob = Problem(
         stage="closest_flat",

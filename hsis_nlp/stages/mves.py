@@ -382,8 +382,11 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
                      f"log volume {-np.linalg.slogdet(A)[1]:.4f}, {bad.size} outside")
         if bad.size == 0:
             break
-        worst = bad[np.argsort(-viol[bad])[:add]]
-        ws = np.union1d(ws, worst)
+        # the most violating points of every facet, so that all facets move at once
+        per_facet = max(1, add // (k + 1))
+        worst = [bad[np.argsort(w[bad, h])[:per_facet]] for h in range(k + 1)]
+        worst = np.concatenate(worst + [bad[np.argsort(-viol[bad])[:per_facet]]])
+        ws = np.union1d(ws, worst[w[worst].min(axis=1) < -tol])
     # undo the conditioning: A (z - mu)/sig + b = (A/sig) z + (b - A mu / sig)
     A_out = A / sig
     b_out = b - A_out @ mu

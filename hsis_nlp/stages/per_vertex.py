@@ -30,12 +30,15 @@ class PerVertexTransforms:
         by the largest): near 0 means a degenerate (planar or collinear) ring.
     degenerate : (N,) bool array
         Vertices whose ring was enlarged or regularised.
+    augmented : (N,) bool array
+        Nearly planar rings that got the virtual normal point.
     """
 
     x: np.ndarray
     residual: np.ndarray
     sigma_min: np.ndarray
     degenerate: np.ndarray
+    augmented: np.ndarray = None
 
 
 def stacked_positions(poses):
@@ -71,7 +74,35 @@ def _ring_sigma(A, vb):
     return G, np.sqrt(ev[:, 0] / np.maximum(ev[:, 2], 1e-300))
 
 
-def per_vertex_transforms(rest, poses, adjacency, degenerate_tol=1e-3, ridge=1e-9):
+def vertex_normals(positions, faces):
+    """Area-weighted unit vertex normals.
+
+    Parameters
+    ----------
+    positions : (..., N, 3) float array
+        One or several meshes with the same triangles.
+    faces : (F, 3) int array
+
+    Returns
+    -------
+    (..., N, 3) float array
+        Zero for vertices in no triangle.
+    """
+    pos = np.asarray(positions, dtype=float)
+    a, b, c = (pos[..., faces[:, k], :] for k in range(3))
+    fn = np.cross(b - a, c - a)  # twice the area times the unit normal
+    N = pos.shape[-2]
+    F = faces.shape[0]
+    S = sp.csr_matrix((np.ones(3 * F), (faces.T.ravel(), np.tile(np.arange(F), 3))),
+                      shape=(N, F))
+    flat = np.moveaxis(fn, -2, 0).reshape(F, -1)
+    vn = np.moveaxis((S @ flat).reshape((N,) + fn.shape[:-2] + (3,)), 0, -2)
+    norm = np.linalg.norm(vn, axis=-1, keepdims=True)
+    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
+
+
+def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-3,
+                          planar_tol=0.1, ridge=1e-9):
     """Best affine transformation per vertex and pose over its one-ring.
 
     Parameters
@@ -85,7 +116,15 @@ def per_vertex_transforms(rest, poses, adjacency, degenerate_tol=1e-3, ridge=1e-
     degenerate_tol : float
         A ring whose relative smallest singular value is below this is
         degenerate; its ring is enlarged to the two-ring and, if still
-        degenerate, regularised towards the mean transformation.
+        degenerate, regularised.
+    faces : (F, 3) int array, optional
+        Triangles. When given, every nearly planar ring (relative smallest
+        singular value below ``planar_tol``; a planar ring does not determine
+        how the normal direction moves) gets one virtual point
+        ``v_i + l n_i -> v'_{i,p} + l n'_{i,p}``, with ``n`` the rest and
+        ``n'`` the deformed vertex normal and ``l`` the ring's RMS radius,
+        as in deformation transfer (Sumner and Popovic 2004).
+    planar_tol : float
     ridge : float
         Relative Tikhonov term added to every 4x4 normal matrix.
 
@@ -114,9 +153,24 @@ def per_vertex_transforms(rest, poses, adjacency, degenerate_tol=1e-3, ridge=1e-
         G, sigma2 = _ring_sigma(A, vb)
         sigma = np.where(degenerate, sigma2, sigma)
     R = (A @ (vb[:, :, None] * Y[:, None, :]).reshape(N, -1)).reshape(N, 4, 3 * P)
+    augmented = np.zeros(N, bool)
+    if faces is not None:
+        planar = np.where(sigma < planar_tol)[0]
+        if planar.size:
+            cnt = np.asarray(A.sum(axis=1)).ravel()[planar]
+            mean = G[planar, :3, 3] / cnt[:, None]
+            rad = np.sqrt(np.maximum(np.trace(G[planar, :3, :3], axis1=1, axis2=2) / cnt
+                                     - (mean ** 2).sum(axis=1), 1e-300))
+            n0 = vertex_normals(rest, faces)[planar]
+            n1 = vertex_normals(poses, faces)[:, planar]  # (P, k, 3)
+            vq = homogeneous(rest[planar] + rad[:, None] * n0)
+            yq = stacked_positions(poses[:, planar] + rad[None, :, None] * n1)
+            G[planar] += vq[:, :, None] * vq[:, None, :]
+            R[planar] += vq[:, :, None] * yq[:, None, :]
+            augmented[planar] = np.linalg.norm(n0, axis=1) > 0
     scale = np.trace(G, axis1=1, axis2=2)[:, None, None]
     reg = ridge * scale * np.eye(4)
-    still = sigma < degenerate_tol
+    still = (sigma < degenerate_tol) & ~augmented
     if still.any():
         # pull the linear part of still-degenerate rings towards identity-free
         # minimum norm: a stronger ridge keeps the solve finite
@@ -125,7 +179,9 @@ def per_vertex_transforms(rest, poses, adjacency, degenerate_tol=1e-3, ridge=1e-
     x = np.ascontiguousarray(T.transpose(0, 2, 1).reshape(N, 12 * P))
     # ring residual: sum_j ||Y_j - T^T vb_j||^2 = sum ||Y_j||^2 - 2 tr(T^T R) + tr(T^T G T)
     yy = A @ (Y ** 2).sum(axis=1)
+    if augmented.any():
+        yy[planar] += (yq ** 2).sum(axis=1)
     res = yy - 2 * np.einsum("nck,nck->n", T, R) + np.einsum("nck,ncd,ndk->n", T, G, T)
     cnt = np.asarray(A.sum(axis=1)).ravel()
     residual = np.sqrt(np.maximum(res, 0.0) / (cnt * 3 * P))
-    return PerVertexTransforms(x, residual, sigma, degenerate)
+    return PerVertexTransforms(x, residual, sigma, degenerate, augmented)
