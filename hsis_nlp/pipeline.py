@@ -32,6 +32,7 @@ FLAT_DEFAULTS = {
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
 }
 MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive"}
+MVES_LOOSE = {"tol": 1e-4, "acceptable_tol": 1e-3}
 
 
 def normalisation(rest):
@@ -118,7 +119,7 @@ def _transforms(X, P):
 
 def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
          flat_options=None, mves_options=None, outlier_fraction=0.0, refine_tol=1e-4,
-         refine_max_iter=50, seed=0, progress=None, problems_out=None):
+         refine_max_iter=50, seed=0, progress=None, problems_out=None, blas_threads=1):
     """Inverse LBS: recover a rig with ``handles`` affine handles from an animation.
 
     Parameters
@@ -148,6 +149,10 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         ``progress(stage, message)``.
     problems_out : list, optional
         If a list, the stage Problems solved are appended to it (for saving).
+    blas_threads : int or None
+        BLAS threads while skinning. The products here are small and many:
+        measured on cat-poses (2 cores, shared), one thread ran the flat
+        stage 5x faster than OpenBLAS's default. None leaves BLAS alone.
 
     Returns
     -------
@@ -157,6 +162,13 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         JSON-ready: per-stage seconds, objectives, solver statuses, E_RMS, max
         error, flat lower bound, compression ratio, options and versions.
     """
+    if blas_threads is not None:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=int(blas_threads), user_api="blas"):
+            return skin(rest, poses, faces, handles, refine, flat_solver, flat_options,
+                        mves_options, outlier_fraction, refine_tol, refine_max_iter, seed,
+                        progress, problems_out, blas_threads=None)
     say = progress or (lambda stage, msg: None)
     t_all = time.perf_counter()
     rest, poses, faces, H = check_inputs(rest, poses, faces, handles)
@@ -223,7 +235,8 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
     mopts = dict(MVES_IPOPT)
     mopts.update(mves_options or {})
     simplex = enclosing_simplex(
-        z, lambda prob, x0: solve(prob, "ipopt", mopts, x0=x0),
+        z, lambda prob, x0, loose: solve(prob, "ipopt", {**mopts, **MVES_LOOSE} if loose
+                                         else mopts, x0=x0),
         outlier_fraction=outlier_fraction, seed=seed,
         progress=lambda m: say("mves", m),
     )

@@ -328,7 +328,9 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
     z : (N, k) float array
         Flat coordinates.
     solve : callable
-        ``solve(problem, x0) -> Result`` (a back-end, e.g. IPOPT).
+        ``solve(problem, x0, loose) -> Result`` (a back-end, e.g. IPOPT);
+        ``loose`` is True while the working set grows (a looser tolerance
+        is enough there) and False for the final solves.
     outlier_fraction : float
         Robust variant: discard this fraction of the points farthest (in
         Mahalanobis distance) from their mean before enclosing; 0 = hard MVES.
@@ -346,15 +348,17 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
     t0 = time.perf_counter()
     z = np.asarray(z, dtype=float)
     N, k = z.shape
-    # condition the points: centre and scale to unit RMS radius
+    # condition the points: centre and whiten (the MVES is affine invariant:
+    # with zc = L^{-1} (z - mu), A zc + b = (A L^{-1}) z + (b - A L^{-1} mu))
     mu = z.mean(axis=0)
-    sig = float(np.sqrt(((z - mu) ** 2).sum(axis=1).mean())) or 1.0
-    zc = (z - mu) / sig
+    C = np.cov((z - mu).T).reshape(k, k)
+    C += 1e-12 * max(np.trace(C), 1e-300) * np.eye(k)
+    Linv = np.linalg.inv(np.linalg.cholesky(C))
+    zc = (z - mu) @ Linv.T
     keep = np.arange(N)
     excluded = np.zeros(0, dtype=int)
     if outlier_fraction > 0:
-        C = np.cov(zc.T).reshape(k, k) + 1e-12 * np.eye(k)
-        md = np.einsum("ni,ij,nj->n", zc, np.linalg.inv(C), zc)
+        md = (zc ** 2).sum(axis=1)  # Mahalanobis distance: zc is whitened
         n_out = int(np.floor(outlier_fraction * N))
         order = np.argsort(md)
         keep, excluded = np.sort(order[: N - n_out]), np.sort(order[N - n_out:])
@@ -366,9 +370,10 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
     add = add_per_round or max(50, 5 * k)
     A, b = initial_simplex(zk)
     results = []
+    loose = True  # grow the working set with loose solves, finish with a strict one
     for rnd in range(max_rounds):
         prob = mves_problem(zk[ws], A, b)
-        res = solve(prob, prob.x0)
+        res = solve(prob, prob.x0, loose)
         results.append(res)
         A_new, b_new = prob.simplex(res.x)
         if np.isfinite(A_new).all() and abs(np.linalg.det(A_new)) > 0:
@@ -378,17 +383,21 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
         bad = np.where(viol > tol)[0]
         bad = bad[~np.isin(bad, ws)] if bad.size else bad
         if progress:
-            progress(f"MVES round {rnd + 1}: {ws.size} points, {res.status.value}, "
-                     f"log volume {-np.linalg.slogdet(A)[1]:.4f}, {bad.size} outside")
+            progress(f"MVES round {rnd + 1}: {ws.size} points, {res.status.value}"
+                     f"{' (loose)' if loose else ''}, log volume "
+                     f"{-np.linalg.slogdet(A)[1]:.4f}, {bad.size} outside")
         if bad.size == 0:
+            if loose:
+                loose = False
+                continue
             break
         # the most violating points of every facet, so that all facets move at once
         per_facet = max(1, add // (k + 1))
         worst = [bad[np.argsort(w[bad, h])[:per_facet]] for h in range(k + 1)]
         worst = np.concatenate(worst + [bad[np.argsort(-viol[bad])[:per_facet]]])
         ws = np.union1d(ws, worst[w[worst].min(axis=1) < -tol])
-    # undo the conditioning: A (z - mu)/sig + b = (A/sig) z + (b - A mu / sig)
-    A_out = A / sig
+    # undo the conditioning
+    A_out = A @ Linv
     b_out = b - A_out @ mu
     corners = simplex_vertices(A_out, b_out)
     weights = barycentric(A_out, b_out, z)
