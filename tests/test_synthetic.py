@@ -279,3 +279,25 @@ def test_rig_round_trip(tmp_path):
     np.testing.assert_array_equal(back.transforms, a.rig.transforms)
     assert back.metadata["shape"] == "creature" and back.metadata["affine"] is False
     assert np.array(back.metadata["handle_centres"]).shape == (3, 3)
+
+
+@pytest.mark.parametrize("shape, affine", [("creature", True), ("tube", False)])
+def test_ground_truth_rig_evaluates_to_zero_error(shape, affine):
+    from hsis_nlp.metrics import evaluate
+
+    anim = make_animation(n_handles=5, n_poses=4, shape=shape, affine=affine, seed=11)
+    res = evaluate(anim.rest, anim.poses, anim.rig)
+    assert res["e_rms"] < 1e-9
+    assert res["max_distance"] < 1e-9
+
+
+def test_ground_truth_rig_survives_writing_to_disk(tmp_path):
+    from hsis_nlp.mesh import load_animation
+    from hsis_nlp.metrics import evaluate
+    from hsis_nlp.rig import load_rig
+
+    anim = make_animation(n_handles=4, n_poses=3, shape="tube", resolution=10, seed=2)
+    paths = write_animation(tmp_path, anim)
+    rest, faces, poses = load_animation(paths.rest, tmp_path / "poses")
+    np.testing.assert_array_equal(faces, anim.faces)
+    assert evaluate(rest, poses, load_rig(paths.rig))["e_rms"] < 1e-9
