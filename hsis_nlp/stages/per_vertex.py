@@ -102,7 +102,7 @@ def vertex_normals(positions, faces):
 
 
 def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-3,
-                          planar_tol=0.1, ridge=1e-9):
+                          planar_tol=0.1, ridge=1e-13):
     """Best affine transformation per vertex and pose over its one-ring.
 
     Parameters
@@ -168,14 +168,22 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
             G[planar] += vq[:, :, None] * vq[:, None, :]
             R[planar] += vq[:, :, None] * yq[:, None, :]
             augmented[planar] = np.linalg.norm(n0, axis=1) > 0
-    scale = np.trace(G, axis1=1, axis2=2)[:, None, None]
+    # solve in ring-centred coordinates u = S vbar, S = [[I, -m], [0, 1]] (m the
+    # ring mean): G_c = S G S^T is well conditioned, and T^T = S^T T_c^T
+    m = G[:, :3, 3] / G[:, 3, 3][:, None]
+    S = np.tile(np.eye(4), (N, 1, 1))
+    S[:, :3, 3] = -m
+    Gc = S @ G @ S.transpose(0, 2, 1)
+    Rc = S @ R
+    scale = np.trace(Gc, axis1=1, axis2=2)[:, None, None]
     reg = ridge * scale * np.eye(4)
     still = (sigma < degenerate_tol) & ~augmented
     if still.any():
-        # pull the linear part of still-degenerate rings towards identity-free
-        # minimum norm: a stronger ridge keeps the solve finite
-        reg = reg + (still * 1e-3)[:, None, None] * scale * np.eye(4)
-    T = np.linalg.solve(G + reg, R)  # (N, 4, 3P)
+        # a ring that is still degenerate: a stronger ridge on the linear part
+        # gives the minimum-norm fit instead of an arbitrary one
+        lin = np.diag([1.0, 1.0, 1.0, 0.0])
+        reg = reg + (still * 1e-3)[:, None, None] * scale * lin
+    T = S.transpose(0, 2, 1) @ np.linalg.solve(Gc + reg, Rc)  # (N, 4, 3P)
     x = np.ascontiguousarray(T.transpose(0, 2, 1).reshape(N, 12 * P))
     # ring residual: sum_j ||Y_j - T^T vb_j||^2 = sum ||Y_j||^2 - 2 tr(T^T R) + tr(T^T G T)
     yy = A @ (Y ** 2).sum(axis=1)

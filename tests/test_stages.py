@@ -1,0 +1,150 @@
+"""The stages one by one: per-vertex fits, the flat chart and coordinates, MVES, weights."""
+
+import numpy as np
+import pytest
+
+from hsis_nlp.backends import solve
+from hsis_nlp.bilinear import flat_coordinates, handles_given_coefficients, reconstruct
+from hsis_nlp.errors import ProblemError
+from hsis_nlp.mesh import one_ring
+from hsis_nlp.stages.closest_flat import FlatChart, closest_flat_problem, pca_flat
+from hsis_nlp.stages.mves import barycentric, enclosing_simplex, mves_problem, simplex_vertices
+from hsis_nlp.stages.per_vertex import (homogeneous, per_vertex_transforms, stacked_positions,
+                                        vertex_normals)
+from hsis_nlp.stages.weights import project_to_simplex, solve_weights, weights_problem
+from hsis_nlp.synthetic import make_animation
+
+
+@pytest.fixture(scope="module")
+def anim():
+    return make_animation(n_handles=4, n_poses=4, shape="tube", resolution=10, seed=5)
+
+
+def _ipopt(prob, x0, loose=False):
+    return solve(prob, "ipopt", {"tol": 1e-9}, x0=x0)
+
+
+def test_per_vertex_is_exact_for_one_affine_motion(anim):
+    rng = np.random.default_rng(0)
+    T = np.eye(3, 4) + 0.2 * rng.standard_normal((3, 3, 4))  # P=3 affine maps
+    poses = np.einsum("prc,nc->pnr", T, homogeneous(anim.rest))
+    pv = per_vertex_transforms(anim.rest, poses, one_ring(anim.faces, len(anim.rest)),
+                               faces=anim.faces)
+    expected = T.reshape(-1)  # x[12p + 4r + c] = T_p[r, c]
+    # rings with the virtual normal point move the normal rigidly, so only the
+    # rings without it are exact
+    exact = ~pv.augmented
+    assert exact.any()
+    np.testing.assert_allclose(pv.x[exact], np.tile(expected, (exact.sum(), 1)), atol=1e-8)
+    assert np.isfinite(pv.x).all() and (pv.residual >= 0).all()
+
+
+def test_vertex_normals_point_outwards_on_a_closed_tube(anim):
+    n = vertex_normals(anim.rest, anim.faces)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+    c = anim.rest.mean(axis=0)
+    assert np.mean(np.einsum("ni,ni->n", n, anim.rest - c) > 0) > 0.5
+
+
+def test_flat_chart_round_trip_and_gauge(anim):
+    P = anim.poses.shape[0]
+    rng = np.random.default_rng(1)
+    W = rng.standard_normal((12 * P, 4))
+    chart = FlatChart(W)
+    W2 = chart.to_W(chart.to_x(W))
+    # same flat: same point p up to the span of B, same span of B
+    B, B2 = W[:, 1:], W2[:, 1:]
+    proj = B2 @ np.linalg.lstsq(B2, B, rcond=None)[0]
+    np.testing.assert_allclose(proj, B, atol=1e-9)
+    d = W[:, 0] - W2[:, 0]
+    np.testing.assert_allclose(B2 @ np.linalg.lstsq(B2, d, rcond=None)[0], d, atol=1e-9)
+    M = rng.standard_normal((3, 3)) + 3 * np.eye(3)  # another basis of the same flat
+    np.testing.assert_allclose(chart.to_x(np.column_stack([W[:, 0], B @ M])),
+                               chart.to_x(W), atol=1e-9)
+
+
+def test_flat_energy_matches_explicit_residuals_and_problem(anim):
+    vb, Y = homogeneous(anim.rest), stacked_positions(anim.poses)
+    pv = per_vertex_transforms(anim.rest, anim.poses, one_ring(anim.faces, len(anim.rest)))
+    W = pca_flat(pv.x, 3)
+    z, e = flat_coordinates(W, vb, Y)
+    rec = reconstruct(W, np.column_stack([np.ones(len(z)), z]), vb)
+    np.testing.assert_allclose(e, ((rec - Y) ** 2).sum(axis=1), rtol=1e-6, atol=1e-12)
+    prob = closest_flat_problem(anim.rest, anim.poses, 3, W)
+    assert prob.evaluate(prob.x0) == pytest.approx(e.sum(), rel=1e-8)
+    # z is optimal: perturbing it increases the residual
+    rec2 = reconstruct(W, np.column_stack([np.ones(len(z)), z + 1e-3]), vb)
+    assert ((rec2 - Y) ** 2).sum() > e.sum()
+
+
+def test_handles_given_coefficients_recovers_ground_truth(anim):
+    vb, Y = homogeneous(anim.rest), stacked_positions(anim.poses)
+    X = handles_given_coefficients(anim.rig.weights, vb, Y)
+    gt = anim.rig.transforms.transpose(1, 0, 2, 3).reshape(4, -1).T
+    np.testing.assert_allclose(X, gt, atol=1e-8)
+
+
+def test_mves_recovers_a_known_simplex():
+    rng = np.random.default_rng(0)
+    k = 4
+    S = rng.standard_normal((k + 1, k)) * 2
+    w = rng.dirichlet(np.full(k + 1, 0.5), 800)
+    w[: k + 1] = np.eye(k + 1)
+    res = enclosing_simplex(w @ S, _ipopt)
+    d = np.linalg.norm(res.corners[:, None] - S[None], axis=2)
+    assert d.min(axis=1).max() < 1e-5
+    assert res.weights.min() > -1e-7
+    np.testing.assert_allclose(res.weights.sum(axis=1), 1.0, atol=1e-12)
+    assert res.working_set.size < 800  # constraint generation kept it small
+
+
+def test_robust_mves_discards_outliers_and_shrinks():
+    rng = np.random.default_rng(2)
+    k = 3
+    S = rng.standard_normal((k + 1, k))
+    z = rng.dirichlet(np.ones(k + 1), 600) @ S
+    z[:6] += 3.0 * rng.standard_normal((6, k))  # a few wild points
+    hard = enclosing_simplex(z, _ipopt)
+    robust = enclosing_simplex(z, _ipopt, outlier_fraction=0.02)
+    assert robust.excluded.size == 12
+    assert set(range(6)) <= set(robust.excluded.tolist())
+    vol = lambda r: -np.linalg.slogdet(r.A)[1]  # noqa: E731
+    assert vol(robust) < vol(hard) - 0.5
+
+
+def test_mves_problem_rejects_bad_points():
+    with pytest.raises(ProblemError, match="NaN"):
+        mves_problem(np.array([[0.0, np.nan], [1, 0], [0, 1]]))
+    with pytest.raises(ProblemError, match="need at least 3"):
+        mves_problem(np.zeros((2, 2)))
+
+
+def test_simplex_vertices_have_unit_barycentric_coordinates():
+    rng = np.random.default_rng(3)
+    A, b = rng.standard_normal((3, 3)) + 3 * np.eye(3), rng.standard_normal(3)
+    np.testing.assert_allclose(barycentric(A, b, simplex_vertices(A, b)), np.eye(4), atol=1e-12)
+
+
+def test_project_to_simplex():
+    w = project_to_simplex(np.array([[2.0, 0.0, 0.0], [0.3, 0.3, 0.3], [-1, 0.5, 0.7]]))
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+    assert (w >= 0).all()
+    np.testing.assert_allclose(w[0], [1, 0, 0])
+
+
+def test_batched_weights_match_ipopt_on_the_same_qp(anim):
+    rng = np.random.default_rng(4)
+    P = anim.poses.shape[0]
+    X = anim.rig.transforms.transpose(1, 0, 2, 3).reshape(4, -1).T
+    X = X + 0.05 * rng.standard_normal(X.shape)  # off the truth: weights become a real QP
+    vb, Y = homogeneous(anim.rest), stacked_positions(anim.poses)
+    from hsis_nlp.bilinear import vertex_matrices
+    w, _, done = solve_weights(vertex_matrices(X, vb), Y)
+    assert done.all() and w.min() >= 0
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+    prob = weights_problem(anim.rest, anim.poses, X)
+    res = solve(prob, "ipopt", {"tol": 1e-10})
+    assert res.ok
+    assert prob.evaluate(w.ravel()) <= res.objective + 1e-7
+    assert prob.constraint_violation(w.ravel()) < 1e-10
+    assert P == 4
