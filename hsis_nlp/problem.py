@@ -59,6 +59,9 @@ class Problem:
         The builder's options (JSON-ready).
     metrics : callable, optional
         ``metrics(x) -> dict`` of stage-defined quality numbers (E_RMS ...).
+    hess_lag : casadi.Function, optional
+        Exact Hessian of the Lagrangian, ``(x, p, lam_f, lam_g) -> upper
+        triangle``, for stages where CasADi's own would be slow to build.
     """
 
     stage: str
@@ -77,6 +80,7 @@ class Problem:
     options: dict = field(default_factory=dict)
     metrics: object = None
     name: str = ""
+    hess_lag: object = None
 
     def __post_init__(self):
         sym = type(self.x)

@@ -74,6 +74,9 @@ def build(problem, options=None):
         plugin.setdefault("print_time", False)
         plugin.setdefault("error_on_fail", False)
         plugin["ipopt"] = ipopt_opts
+        if (problem.hess_lag is not None
+                and ipopt_opts.get("hessian_approximation", "exact") == "exact"):
+            plugin["hess_lag"] = problem.hess_lag
         t = time.perf_counter()
         try:
             cache[key] = ca.nlpsol("ipopt_" + problem.stage, "ipopt", problem.nlp(), plugin)
