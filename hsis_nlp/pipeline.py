@@ -33,6 +33,9 @@ FLAT_DEFAULTS = {
 }
 MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive"}
 MVES_LOOSE = {"tol": 1e-4, "acceptable_tol": 1e-3}
+MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
+             "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+             "mu_init": 1e-4}
 
 
 def normalisation(rest):
@@ -235,8 +238,10 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
     mopts = dict(MVES_IPOPT)
     mopts.update(mves_options or {})
     simplex = enclosing_simplex(
-        z, lambda prob, x0, loose: solve(prob, "ipopt", {**mopts, **MVES_LOOSE} if loose
-                                         else mopts, x0=x0),
+        z, lambda prob, x0, loose, lam_g0: solve(
+            prob, "ipopt",
+            {**mopts, **(MVES_LOOSE if loose else {}), **(MVES_WARM if lam_g0 is not None else {})},
+            x0=x0, lam_g0=lam_g0),
         outlier_fraction=outlier_fraction, seed=seed,
         progress=lambda m: say("mves", m),
     )

@@ -56,6 +56,9 @@ class Result:
         Options used.
     history : list of (seconds, objective) pairs
         Per-iteration objective, for plots (may be empty).
+    multipliers : dict
+        Final Lagrange multipliers where the back-end gives them
+        (``lam_g`` (m,), ``lam_x`` (n,)); empty otherwise.
     """
 
     x: np.ndarray
@@ -72,6 +75,7 @@ class Result:
     build_seconds: float = 0.0
     options: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
+    multipliers: dict = field(default_factory=dict)
 
     @property
     def ok(self):

@@ -38,7 +38,7 @@ def get_backend(name):
         raise SolverError(f"solver {base!r} is not available: {exc}") from exc
 
 
-def solve(problem, solver="ipopt", options=None, x0=None):
+def solve(problem, solver="ipopt", options=None, x0=None, **warm):
     """Solve ``problem`` with the named back-end.
 
     Parameters
@@ -50,10 +50,13 @@ def solve(problem, solver="ipopt", options=None, x0=None):
         Back-end options.
     x0 : (n,) float array, optional
         Initial point (default ``problem.x0``).
+    **warm
+        Back-end specific warm-start data (IPOPT: ``lam_g0``, ``lam_x0``).
 
     Returns
     -------
     Result
     """
     base, algo = parse_solver(solver)
-    return get_backend(base).solve(problem, options=dict(options or {}), x0=x0, algorithm=algo)
+    return get_backend(base).solve(problem, options=dict(options or {}), x0=x0, algorithm=algo,
+                                   **warm)

@@ -86,18 +86,31 @@ def build(problem, options=None):
     return cache[key], opts, problem._ipopt_build_seconds[key]
 
 
-def solve(problem, options=None, x0=None, algorithm=None):
-    """Solve ``problem`` with IPOPT; returns a Result (never raises for non-convergence)."""
+def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=None):
+    """Solve ``problem`` with IPOPT; returns a Result (never raises for non-convergence).
+
+    ``lam_g0`` (m,) and ``lam_x0`` (n,) are initial multipliers for a warm
+    start (use with the option ``warm_start_init_point=yes``); the Result's
+    ``multipliers`` holds the final ``lam_g`` and ``lam_x``.
+    """
     if algorithm:
         raise SolverError(f"ipopt takes no algorithm (got ipopt:{algorithm})")
     solver, opts, build_s = build(problem, options)
     x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
+    warm = {}
+    if lam_g0 is not None:
+        warm["lam_g0"] = np.asarray(lam_g0, dtype=float).ravel()
+    if lam_x0 is not None:
+        warm["lam_x0"] = np.asarray(lam_x0, dtype=float).ravel()
     t = time.perf_counter()
+    multipliers = {}
     try:
         sol = solver(
             x0=x0, p=problem.p_value, lbx=problem.lbx, ubx=problem.ubx,
-            lbg=problem.lbg, ubg=problem.ubg,
+            lbg=problem.lbg, ubg=problem.ubg, **warm,
         )
+        multipliers = {"lam_g": np.asarray(sol["lam_g"], dtype=float).ravel(),
+                       "lam_x": np.asarray(sol["lam_x"], dtype=float).ravel()}
         stats = solver.stats()
         x = np.asarray(sol["x"], dtype=float).ravel()
         native = stats.get("return_status", "unknown")
@@ -127,4 +140,5 @@ def solve(problem, options=None, x0=None, algorithm=None):
         build_seconds=build_s,
         options=opts,
         history=hist,
+        multipliers=multipliers,
     )

@@ -370,9 +370,11 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
     z : (N, k) float array
         Flat coordinates.
     solve : callable
-        ``solve(problem, x0, loose) -> Result`` (a back-end, e.g. IPOPT);
-        ``loose`` is True while the working set grows (a looser tolerance
-        is enough there) and False for the final solves.
+        ``solve(problem, x0, loose, lam_g0) -> Result`` (a back-end, e.g.
+        IPOPT); ``loose`` is True while the working set grows (a looser
+        tolerance is enough there) and False for the final solves;
+        ``lam_g0`` is None in the first round, then the previous round's
+        constraint multipliers (zero for new points) for a warm start.
     outlier_fraction : float
         Robust variant: discard this fraction of the points farthest (in
         Mahalanobis distance) from their mean before enclosing; 0 = hard MVES.
@@ -413,10 +415,21 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
     A, b = initial_simplex(zk)
     results = []
     loose = True  # grow the working set with loose solves, finish with a strict one
+    lam = {}  # point index -> its (H,) multipliers from the last solve (warm start)
+    lam_eq = None
     for rnd in range(max_rounds):
         prob = mves_problem(zk[ws], A, b)
-        res = solve(prob, prob.x0, loose)
+        lam_g0 = None
+        if lam_eq is not None:
+            lam_g0 = np.concatenate([np.concatenate([lam.get(i, np.zeros(k + 1)) for i in ws]),
+                                     lam_eq])
+        res = solve(prob, prob.x0, loose, lam_g0)
         results.append(res)
+        lg = res.multipliers.get("lam_g") if res.multipliers else None
+        if lg is not None and lg.size == prob.m:
+            per = lg[: ws.size * (k + 1)].reshape(ws.size, k + 1)
+            lam = {int(i): per[j] for j, i in enumerate(ws)}
+            lam_eq = lg[ws.size * (k + 1):]
         A_new, b_new = prob.simplex(res.x)
         if np.isfinite(A_new).all() and abs(np.linalg.det(A_new)) > 0:
             A, b = A_new, b_new
