@@ -20,7 +20,7 @@ def anim():
     return make_animation(n_handles=4, n_poses=4, shape="tube", resolution=10, seed=5)
 
 
-def _ipopt(prob, x0, loose=False):
+def _ipopt(prob, x0, loose=False, lam_g0=None):
     return solve(prob, "ipopt", {"tol": 1e-9}, x0=x0)
 
 
