@@ -375,12 +375,12 @@ def _print_result(problem, result, ref, out):
 @register("solve", "solve a saved problem file with one solver", _solve_arguments)
 def _solve(args):
     from .backends import solve
-    from .compare import solver_options
+    from .compare import parse_spec, solver_options
     from .problem_file import check_reference, load_problem
 
     problem = load_problem(args.file)
     opts = solver_options(args.solver, {args.solver: _key_values(args.option)}, args.time_limit)
-    result = solve(problem, args.solver, opts)
+    result = solve(problem, parse_spec(args.solver)[0], opts)
     ref = check_reference(problem, result)
     _print_result(problem, result, ref, sys.stdout)
     if args.out:
@@ -398,7 +398,8 @@ def _compare_arguments(parser):
                         help="problem manifests (.json) or recipes")
     parser.add_argument(
         "--solvers", default="ipopt,nlopt:LD_SLSQP,alternating",
-        help="comma-separated solvers (default ipopt,nlopt:LD_SLSQP,alternating)",
+        help="comma-separated solvers (default ipopt,nlopt:LD_SLSQP,alternating); a solver "
+        "may carry options, 'ipopt[hessian_approximation=limited-memory]', to appear twice",
     )
     parser.add_argument(
         "--option", action="append", default=[], metavar="[SOLVER/]KEY=VALUE",
@@ -414,10 +415,10 @@ def _compare_arguments(parser):
 
 @register("compare", "every solver on every saved problem: table and plots", _compare_arguments)
 def _compare(args):
-    from .compare import compare, markdown_table, write_outputs
+    from .compare import compare, markdown_table, split_solvers, write_outputs
     from .problem_file import load_problem
 
-    solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    solvers = split_solvers(args.solvers)
     if not solvers:
         raise HsisError("--solvers: give at least one solver, e.g. ipopt,nlopt:LD_SLSQP")
     options = {}
@@ -434,8 +435,10 @@ def _compare(args):
     rows = compare(problems, solvers, options, args.time_limit, progress=progress)
     sys.stdout.write(markdown_table(rows))
     if args.out:
-        cmd = " ".join(["hsis compare", *args.files, "--solvers", ",".join(solvers)]
-                       + [f"--option {o}" for o in args.option]
+        import shlex
+
+        cmd = " ".join(["hsis compare", *args.files, "--solvers", shlex.quote(",".join(solvers))]
+                       + [f"--option {shlex.quote(o)}" for o in args.option]
                        + ([f"--time-limit {args.time_limit:g}"] if args.time_limit else [])
                        + [f"--out {args.out}"])
         written = write_outputs(rows, args.out, command=cmd, plots=not args.no_plots)

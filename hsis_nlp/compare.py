@@ -33,7 +33,7 @@ COLUMNS = [
     ("status", "status"),
     ("objective", "objective"),
     ("reference_difference", "f - f_ref"),
-    ("reached", "ref reached"),
+    ("reached", "ref reached"),  # yes / no / better (below the reference beyond its tol)
     ("constraint_violation", "violation"),
     ("e_rms", "E_RMS"),
     ("iterations", "iterations"),
@@ -42,16 +42,61 @@ COLUMNS = [
 ]
 
 
+def parse_spec(spec):
+    """Split a solver spec with inline options, ``"ipopt[hessian_approximation=limited-memory]"``.
+
+    Parameters
+    ----------
+    spec : str
+        A solver name, optionally followed by ``[key=value;key=value ...]``
+        (``;`` or ``,`` between options), so that one table can hold the
+        same back-end with two settings.
+
+    Returns
+    -------
+    (str, dict)
+        The solver name and the inline options (strings; back-ends coerce).
+    """
+    spec = str(spec).strip()
+    if not spec.endswith("]") or "[" not in spec:
+        return spec, {}
+    name, _, inner = spec[:-1].partition("[")
+    opts = {}
+    for item in re.split(r"[;,]", inner):
+        if not item.strip():
+            continue
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise HsisError(f"solver {spec!r}: inline options are key=value, got {item!r}")
+        opts[key.strip()] = value.strip()
+    return name.strip(), opts
+
+
+def split_solvers(text):
+    """``"ipopt,nlopt:LD_MMA[maxeval=10,maxtime=5]"`` -> the specs (commas inside [] kept)."""
+    out, depth, cur = [], 0, ""
+    for ch in str(text):
+        depth += (ch == "[") - (ch == "]")
+        if ch == "," and depth == 0:
+            out.append(cur.strip())
+            cur = ""
+        else:
+            cur += ch
+    out.append(cur.strip())
+    return [s for s in out if s]
+
+
 def solver_options(solver, options=None, time_limit=None):
     """The options of one solver from a dict keyed by back-end or full solver name.
 
     Parameters
     ----------
     solver : str
-        ``"ipopt"``, ``"nlopt:LD_SLSQP"`` ...
+        ``"ipopt"``, ``"nlopt:LD_SLSQP"``, ``"ipopt[tol=1e-10]"`` ...
     options : dict, optional
         ``{"nlopt": {...}, "nlopt:LD_SLSQP": {...}, "ipopt": {...}}``; the
-        back-end's entry is applied first, then the full name's.
+        back-end's entry is applied first, then the full name's, then the
+        full spec's, then the spec's inline options.
     time_limit : float, optional
         Seconds, set through :data:`TIME_OPTION` unless the options set it.
 
@@ -59,19 +104,27 @@ def solver_options(solver, options=None, time_limit=None):
     -------
     dict
     """
-    base, _ = parse_solver(solver)
+    name, inline = parse_spec(solver)
+    base, _ = parse_solver(name)
     out = {}
     options = options or {}
-    out.update(options.get(base, {}))
-    if solver != base:
-        out.update(options.get(solver, {}))
+    for key in dict.fromkeys([base, name, solver]):
+        out.update(options.get(key, {}))
+    out.update(inline)
     if time_limit is not None and TIME_OPTION.get(base) not in out:
         out[TIME_OPTION[base]] = float(time_limit)
     return out
 
 
 def problem_label(problem):
-    """Short name of a problem for tables and file names (its file stem, else stage and name)."""
+    """Short name of a problem for tables and file names.
+
+    The recipe's stem for a compiled recipe, else the file stem, else the
+    stage and name.
+    """
+    recipe = ((getattr(problem, "manifest", None) or {}).get("provenance") or {}).get("recipe")
+    if recipe:
+        return Path(recipe).stem
     src = getattr(problem, "source", None)
     if src:
         return Path(src).stem
@@ -106,7 +159,7 @@ def run_one(problem, solver, options=None, label=None):
         "options": dict(options or {}),
     }
     try:
-        res = solve(problem, solver, options)
+        res = solve(problem, parse_spec(solver)[0], options)
     except HsisError as exc:
         row.update(_error_row(str(exc)))
         return row
@@ -127,6 +180,7 @@ def run_one(problem, solver, options=None, label=None):
         "iterations": int(res.iterations),
         "evaluations": int(res.evaluations),
         "seconds": float(res.seconds),
+        "build_seconds": float(res.build_seconds),
         "message": res.message,
         "native_status": res.native_status,
         "metrics": {k: v for k, v in metrics.items() if k != "e_rms"},
@@ -134,6 +188,7 @@ def run_one(problem, solver, options=None, label=None):
         "reference_tolerance": ref["tolerance"] if ref else None,
         "reference_difference": ref["difference"] if ref else None,
         "reached": ref["reached"] if ref else None,
+        "better": ref["better"] if ref else None,
         "history": [(float(t), float(f)) for t, f in res.history],
         "constrained": problem.m > 0,
         "options": res.summary()["options"],
@@ -150,6 +205,7 @@ def _error_row(reason):
         "iterations": 0,
         "evaluations": 0,
         "seconds": 0.0,
+        "build_seconds": 0.0,
         "message": reason,
         "native_status": None,
         "metrics": {},
@@ -157,29 +213,41 @@ def _error_row(reason):
         "reference_tolerance": None,
         "reference_difference": None,
         "reached": None,
+        "better": None,
         "history": [],
     }
 
 
-def compare(problems, solvers, options=None, time_limit=None, progress=None):
+def compare(problems, solvers, options=None, time_limit=None, progress=None, blas_threads=1):
     """Every solver on every problem.
 
     Parameters
     ----------
     problems : list of Problem or of (label, Problem)
     solvers : list of str
+        Solver names or specs with inline options (:func:`parse_spec`).
     options : dict, optional
         Per back-end or per solver options (see :func:`solver_options`).
     time_limit : float, optional
         Wall-time limit in seconds for every solve.
     progress : callable, optional
         ``progress(row)`` after every solve.
+    blas_threads : int or None
+        BLAS threads during the solves (threadpoolctl), 1 by default as in
+        :func:`hsis_nlp.pipeline.skin`: the products here are small and many,
+        and extra threads only slow them down on a shared machine. None
+        leaves the BLAS alone.
 
     Returns
     -------
     list of dict
         One row per (problem, solver), problems outer (see :func:`run_one`).
     """
+    if blas_threads is not None:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=int(blas_threads), user_api="blas"):
+            return compare(problems, solvers, options, time_limit, progress, None)
     rows = []
     for item in problems:
         label, prob = item if isinstance(item, tuple) else (problem_label(item), item)
@@ -206,6 +274,8 @@ def _cell(key, v):
         return "" if key != "e_rms" else "n/a"
     if isinstance(v, bool):
         return "yes" if v else "no"
+    if key == "reached" and v == "better":
+        return "better"
     if key in ("objective", "reference_difference"):
         return f"{v:.10g}"
     if key == "constraint_violation":
@@ -232,8 +302,13 @@ def markdown_table(rows):
     sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
     lines = [head, sep]
     for r in rows:
-        lines.append("| " + " | ".join(_cell(k, r.get(k)).replace("|", "/") for k, _ in COLUMNS)
-                     + " |")
+        cells = []
+        for k, _ in COLUMNS:
+            v = r.get(k)
+            if k == "reached" and v and r.get("better"):
+                v = "better"  # below the reference by more than its tolerance
+            cells.append(_cell(k, v).replace("|", "/"))
+        lines.append("| " + " | ".join(cells) + " |")
     notes = [r for r in rows if r.get("status") != Status.SUCCESS.value and r.get("message")]
     if notes:
         lines += ["", "Solver messages (rows not reporting success):", ""]
@@ -251,8 +326,8 @@ def write_csv(rows, path):
     rows : list of dict
     path : str or os.PathLike
     """
-    keys = [k for k, _ in COLUMNS] + ["stage", "reference", "reference_tolerance",
-                                      "native_status", "message"]
+    keys = [k for k, _ in COLUMNS] + ["better", "stage", "reference", "reference_tolerance",
+                                      "build_seconds", "native_status", "message"]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(keys)
@@ -264,7 +339,12 @@ def plot_histories(rows, out_dir):
     """One PNG per problem: objective against seconds, one line per solver.
 
     matplotlib (Agg) is imported here only. A problem whose objectives are all
-    positive gets a logarithmic y axis; seconds are on a logarithmic axis.
+    positive gets a logarithmic y axis; seconds are on a logarithmic axis. On
+    a problem without constraints each line is the best objective so far (all
+    iterates are feasible); with constraints it is the objective of every
+    iterate, feasible or not, and the y range is set by the first and last
+    points and the reference, so infeasible excursions may leave the plot.
+    IPOPT's times are its solve time spread evenly over its iterations.
 
     Parameters
     ----------
@@ -306,16 +386,19 @@ def plot_histories(rows, out_dir):
         for r, t, f in lines:
             ax.plot(np.maximum(t, t_floor), f, label=f"{r['solver']} ({r['status']})", lw=1.3)
             ax.plot([max(t[-1], t_floor)], f[-1:], "o", color=ax.lines[-1].get_color(), ms=4)
+        ref = next((r.get("reference") for r in rs if r.get("reference") is not None), None)
         if lines:
-            # keep wild iterates (restoration phases, infeasible trial points) off the scale
-            lo = ys.min()
-            hi = max(max(f[0] for _, _, f in lines), max(f[-1] for _, _, f in lines))
-            if positive:
+            # the scale is set by the first and last points (and the reference), so that
+            # wild iterates (restoration phases, infeasible trial points) go off the plot
+            ends = [f[0] for _, _, f in lines] + [f[-1] for _, _, f in lines]
+            if ref is not None:
+                ends.append(ref)
+            lo, hi = min(ends), max(ends)
+            if positive and lo > 0:
                 ax.set_ylim(lo / 1.5, hi * 1.5)
             elif hi > lo:
-                pad = 0.05 * (hi - lo)
+                pad = 0.08 * (hi - lo)
                 ax.set_ylim(lo - pad, hi + pad)
-        ref = next((r.get("reference") for r in rs if r.get("reference") is not None), None)
         if ref is not None and (not positive or ref > 0):
             ax.axhline(ref, color="k", ls=":", lw=1, label="reference")
         ax.set_xscale("log")

@@ -109,8 +109,8 @@ def array_sha256(a):
 
     Parameters
     ----------
-    a : ndarray
-        Any non-object array.
+    a : (...) array
+        Any non-object array, of any shape.
 
     Returns
     -------
@@ -279,9 +279,19 @@ def save_problem(path, problem, reference=None, provenance=None):
     np.savez_compressed(tmp_npz, **arrays)
     os.replace(tmp_npz, npz_path)
     tmp_json = manifest_path.with_name(manifest_path.name + ".tmp")
-    tmp_json.write_text(json.dumps(manifest, indent=1, allow_nan=False) + "\n")
+    tmp_json.write_text(_dumps(manifest) + "\n")
     os.replace(tmp_json, manifest_path)
     return manifest_path
+
+
+_NUM_LIST = re.compile(r"\[\s*((?:-?[0-9.eE+-]+,\s*)*-?[0-9.eE+-]+)\s*\]")
+
+
+def _dumps(obj):
+    """JSON with one key per line but short number lists (shapes) on one line."""
+    text = json.dumps(obj, indent=1, allow_nan=False)
+    return _NUM_LIST.sub(lambda m: "[" + ", ".join(v.strip() for v in m.group(1).split(",")) + "]",
+                         text)
 
 
 def read_manifest(path):
@@ -480,7 +490,10 @@ def check_reference(problem, result):
 
 
 def cache_dir():
-    """The folder recipes are compiled into: ``$HSIS_CACHE/problems`` or ``~/.cache/hsis_nlp/problems``.
+    """The folder recipes are compiled into, outside the repository.
+
+    ``$HSIS_CACHE/problems`` if that variable is set, else
+    ``~/.cache/hsis_nlp/problems``.
 
     Returns
     -------
@@ -516,6 +529,10 @@ def normalise_animation(rest, poses):
 def flat_problem_from_animation(rest, faces, poses, n_handles):
     """The closest-flat Problem of an animation, in normalised coordinates, PCA start.
 
+    The same start as :func:`hsis_nlp.pipeline.skin`: Stage-1 transformations
+    (with the faces, so planar rings get their normal point) and a PCA
+    weighted by the inverse ring residual.
+
     Parameters
     ----------
     rest : (N, 3) float array
@@ -532,8 +549,10 @@ def flat_problem_from_animation(rest, faces, poses, n_handles):
     from .stages.per_vertex import per_vertex_transforms
 
     rest_n, poses_n = normalise_animation(rest, poses)
-    pv = per_vertex_transforms(rest_n, poses_n, one_ring(faces, rest_n.shape[0]))
-    W0 = pca_flat(pv.x, int(n_handles))
+    faces = np.asarray(faces)
+    pv = per_vertex_transforms(rest_n, poses_n, one_ring(faces, rest_n.shape[0]), faces=faces)
+    conf = 1.0 / (pv.residual + 1e-3 * float(np.median(pv.residual)) + 1e-15)
+    W0 = pca_flat(pv.x, int(n_handles), weights=conf)
     return closest_flat_problem(rest_n, poses_n, int(n_handles), W0)
 
 
@@ -542,6 +561,17 @@ def _recipe_key(recipe, files):
         {k: v for k, v in recipe.items() if k not in ("reference", "description")},
         sort_keys=True).encode())
     h.update(f"format{FORMAT_VERSION}|{__version__}".encode())
+    # the code that turns a dataset into a problem: a change compiles afresh
+    import inspect
+
+    here = Path(__file__).resolve().parent
+    h.update(inspect.getsource(flat_problem_from_animation).encode())
+    h.update(inspect.getsource(normalise_animation).encode())
+    for src in ("stages/per_vertex.py", "stages/closest_flat.py"):
+        try:
+            h.update((here / src).read_bytes())
+        except OSError:  # pragma: no cover
+            pass
     for f in files:
         st = os.stat(f)
         h.update(f"{Path(f).name}|{st.st_size}|{st.st_mtime_ns}".encode())
@@ -559,7 +589,7 @@ def compile_recipe(path, cache=None, force=False):
 
     ``dataset`` is a name of :data:`hsis_nlp.data.DATASETS` (read from
     ``$HSIS_DATA`` or ``../shared/data``). The closest-flat problem is built
-    in normalised coordinates from the PCA of the Stage-1 transformations.
+    by :func:`flat_problem_from_animation`.
 
     Parameters
     ----------
@@ -574,8 +604,9 @@ def compile_recipe(path, cache=None, force=False):
     -------
     pathlib.Path
         The compiled manifest. Its name carries a key of the recipe, the
-        dataset files' sizes and times and the library version, so a changed
-        input compiles afresh.
+        dataset files' sizes and times, the library version and the source
+        of the modules that build the problem, so a changed input compiles
+        afresh.
     """
     from .data import dataset_paths
     from .mesh import load_animation
@@ -607,6 +638,13 @@ def compile_recipe(path, cache=None, force=False):
     stem = out_dir / f"{rpath.stem}-{_recipe_key(recipe, files)}"
     manifest_path, npz_path = _paths(stem)
     if manifest_path.exists() and npz_path.exists() and not force:
+        # the reference is not part of the key: a recipe's new reference updates the manifest
+        m = json.loads(manifest_path.read_text())
+        if m.get("reference") != recipe.get("reference"):
+            m["reference"] = recipe.get("reference")
+            tmp = manifest_path.with_name(manifest_path.name + ".tmp")
+            tmp.write_text(_dumps(m) + "\n")
+            os.replace(tmp, manifest_path)
         return manifest_path
     anim = load_animation(rest_path, poses_glob)
     problem = flat_problem_from_animation(anim.rest, anim.faces, anim.poses, recipe["n_handles"])

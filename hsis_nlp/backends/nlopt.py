@@ -188,7 +188,13 @@ class _Split:
 
     @property
     def m_in(self):
+        """Rows of ``c`` (a two-sided constraint is two rows)."""
         return self.up.size + self.lo.size
+
+    @property
+    def n_inequalities(self):
+        """Inequality constraints of the Problem (each counted once)."""
+        return np.union1d(self.up, self.lo).size
 
 
 class _Evaluator:
@@ -281,12 +287,21 @@ class _Evaluator:
         self._scatter(self.g, self.g_nz, self._g_idx)
 
 
+def _evaluate(problem, x):
+    """``(f, violation)`` by the Problem; NaN and inf if the Problem's own evaluation fails."""
+    try:
+        return problem.evaluate(x), problem.constraint_violation(x)
+    except RuntimeError:
+        return float("nan"), float("inf")
+
+
 def _error_result(problem, x0, solver, message, opts, seconds=0.0, native="INVALID_ARGS"):
     x0 = np.asarray(x0, dtype=float)
+    f, viol = _evaluate(problem, x0)
     return Result(
         x=x0,
-        objective=problem.evaluate(x0),
-        constraint_violation=problem.constraint_violation(x0),
+        objective=f,
+        constraint_violation=viol,
         status=Status.ERROR,
         solver=solver,
         native_status=native,
@@ -332,10 +347,27 @@ def _check_capabilities(problem, name, local, split, solver):
         )
     if split.m_in and not ineq:
         raise SolverError(
-            f"{solver}: the {problem.stage} problem has {split.m_in} inequality constraints "
+            f"{solver}: the {problem.stage} problem has {split.n_inequalities} inequality "
+            "constraints "
             f"and {name} handles bounds only; use nlopt:LD_SLSQP, nlopt:LD_MMA, "
             "nlopt:LD_CCSAQ or nlopt:AUGLAG"
         )
+
+
+def _memory_estimate(name, local, n, rows):
+    """Bytes of the dense arrays nlopt will hold, and a description of them.
+
+    The constraint Jacobian is ``rows x n``; SLSQP (also as AUGLAG's local
+    algorithm) adds its quasi-Newton matrix and least-squares work arrays,
+    about ``(3n + rows)(n + 1) + (n + rows) n + n(n + 1)/2`` doubles.
+    """
+    jac = 8 * rows * n
+    what = f"constraint Jacobian {rows} rows x {n} variables x 8 bytes"
+    if "LD_SLSQP" in (name, local):
+        work = 8 * ((3 * n + rows) * (n + 1) + (n + rows) * n + n * (n + 1) // 2)
+        what += f", plus {work / 2 ** 20:.1f} MB of SLSQP work arrays ({n} variables)"
+        jac += work
+    return jac, what
 
 
 def _local_algorithm(name, local, split):
@@ -411,14 +443,13 @@ def solve(problem, options=None, x0=None, algorithm=None):
     if local is not None:
         opts["local"] = local
     rows = split.m_eq + split.m_in
-    dense = 8 * rows * n
+    dense, what = _memory_estimate(name, local, n, rows)
     if dense > float(opts["max_dense_bytes"]):
         raise SolverError(
-            f"{solver}: the dense constraint Jacobian of the {problem.stage} problem would "
-            f"take {dense / 2 ** 20:.1f} MB ({rows} rows x {n} variables x 8 bytes), more "
-            f"than max_dense_bytes = {float(opts['max_dense_bytes']) / 2 ** 20:.1f} MB; "
-            "nlopt's Jacobians are dense: use ipopt (sparse), or raise max_dense_bytes "
-            "if the memory is there"
+            f"{solver}: the {problem.stage} problem would need {dense / 2 ** 20:.1f} MB of "
+            f"dense arrays ({what}), more than max_dense_bytes = "
+            f"{float(opts['max_dense_bytes']) / 2 ** 20:.1f} MB; nlopt's Jacobians are "
+            "dense: use ipopt (sparse), or raise max_dense_bytes if the memory is there"
         )
     if int(opts["maxeval"]) <= 0 and float(opts["maxtime"]) <= 0:
         raise SolverError(
@@ -594,19 +625,18 @@ def solve(problem, options=None, x0=None, algorithm=None):
     if not np.isfinite(x).all():
         x = state["best_x"] if state["best_x"] is not None else x0.copy()
         message += " (nlopt returned a non-finite point; the best point seen is kept)"
-    f = problem.evaluate(x)
-    viol = problem.constraint_violation(x)
+    f, viol = _evaluate(problem, x)
     ftol = float(opts["feasibility_tol"])
     if state["best_x"] is not None:
         xb = state["best_x"]
+        fb, vb = _evaluate(problem, xb)
         if constrained:
             # the best point known to be feasible, when nlopt's point is not
-            better = (not np.isfinite(f) or viol > ftol) and problem.constraint_violation(xb) <= ftol
+            better = (not np.isfinite(f) or viol > ftol) and vb <= ftol
         else:
-            better = not np.isfinite(f) or state["best_f"] < f
-        if better:
-            x, f = xb, problem.evaluate(xb)
-            viol = problem.constraint_violation(xb)
+            better = not np.isfinite(f) or fb < f
+        if better and np.isfinite(fb):
+            x, f, viol = xb, fb, vb
             message += " (nlopt's final point is worse; the best feasible point seen is kept)"
     if status.ok and not np.isfinite(f):
         status, message = Status.NUMERICAL_TROUBLE, message + " (objective not finite)"
@@ -654,7 +684,9 @@ def gradient_callbacks(problem):
         return f, ev.grad.copy()
 
     def constraints(x):
+        if not ev.m:
+            return np.zeros(0), np.zeros((0, ev.n))
         ev.constraints(np.asarray(x, dtype=float), True)
-        return ev.g.copy(), (ev.jac.copy() if ev.m else np.zeros((0, ev.n)))
+        return ev.g.copy(), ev.jac.copy()
 
     return objective, constraints

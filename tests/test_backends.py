@@ -1,0 +1,311 @@
+"""The solver back-ends: the Result contract over every back-end, agreement, nlopt specifics."""
+
+import json
+import time
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from _small_problems import HAND_MADE, synthetic
+from hsis_nlp.backends import solve
+from hsis_nlp.backends.nlopt import gradient_callbacks
+from hsis_nlp.errors import SolverError
+from hsis_nlp.problem import Problem
+from hsis_nlp.result import Result, Status
+
+#: quick options for every solver (the problems are tiny)
+QUICK = {
+    "ipopt": {"max_wall_time": 20},
+    "alternating": {"max_iter": 2000, "max_time": 20},
+}
+
+
+def _opts(solver):
+    if solver.startswith("nlopt"):
+        return {"maxtime": 20}
+    return dict(QUICK.get(solver, {}))
+
+
+def _problem(name):
+    return HAND_MADE[name]() if name in HAND_MADE else synthetic(name)
+
+
+# (problem, solver) pairs where the back-end takes the problem
+CONTRACT = [
+    (p, s)
+    for p in ["rosenbrock", "bounded_quadratic", "equality_qp", "disc", "closest_flat",
+              "mves", "weights"]
+    for s in ["ipopt", "nlopt:LD_SLSQP", "nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:LD_LBFGS",
+              "nlopt:AUGLAG", "alternating"]
+    if not (s in ("nlopt:LD_MMA", "nlopt:LD_CCSAQ") and p in ("equality_qp", "mves", "weights"))
+    and not (s == "nlopt:LD_LBFGS" and p in ("equality_qp", "disc", "mves", "weights"))
+    and not (s == "alternating" and p != "closest_flat")
+    # MMA / CCSAQ / AUGLAG on the flat and the weights: correct but slow, covered elsewhere
+    and not (s in ("nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:AUGLAG")
+             and p in ("closest_flat", "weights"))
+]
+
+
+#: MMA / CCSAQ crawl along Rosenbrock's valley; AUGLAG's inner L-BFGS ends in
+#: nlopt's generic FAILURE on the equality QP although its point is right
+KNOWN_NOT_OK = {
+    ("rosenbrock", "nlopt:LD_MMA"): Status.ITERATION_LIMIT,
+    ("rosenbrock", "nlopt:LD_CCSAQ"): Status.ITERATION_LIMIT,
+    ("equality_qp", "nlopt:AUGLAG"): Status.NUMERICAL_TROUBLE,
+}
+
+
+@pytest.mark.parametrize("name,solver", CONTRACT)
+def test_result_contract(name, solver):
+    problem = _problem(name)
+    res = solve(problem, solver, _opts(solver))
+    assert isinstance(res, Result)
+    assert isinstance(res.status, Status)
+    assert res.solver.split(":")[0] == solver.split(":")[0]
+    assert res.solver.startswith(solver.split(":")[0])
+    x = np.asarray(res.x)
+    assert x.shape == (problem.n,) and x.dtype == float
+    # objective and violation are the Problem's own numbers, not the solver's
+    assert res.objective == problem.evaluate(x)
+    assert res.constraint_violation == problem.constraint_violation(x)
+    assert res.seconds > 0
+    assert res.iterations >= 0 and res.evaluations >= 1
+    assert res.gradient_evaluations >= 0
+    assert res.native_status is not None and isinstance(res.message, str)
+    assert isinstance(res.options, dict) and res.options
+    assert res.ok == (res.status in (Status.SUCCESS, Status.ACCEPTABLE))
+    if res.history:
+        t = np.array([h[0] for h in res.history])
+        assert np.all(np.diff(t) >= 0) and t[0] >= 0
+    # the summary is JSON, the status word is in the vocabulary
+    d = json.loads(res.to_json())
+    assert d["status"] in {s.value for s in Status}
+    assert len(d["x"]) == problem.n
+    if (name, solver) in KNOWN_NOT_OK:
+        # a known non-success (see KNOWN_NOT_OK): reported as such, with progress made
+        assert res.status is KNOWN_NOT_OK[name, solver]
+        assert res.objective < problem.evaluate(problem.x0)
+        assert np.allclose(x, problem.solution, atol=1e-2)
+        return
+    # these tiny problems are solved by every back-end that takes them
+    assert res.ok, f"{solver} on {name}: {res.status} {res.message}"
+    if hasattr(problem, "solution"):
+        assert np.allclose(x, problem.solution, atol=2e-4), (x, problem.solution)
+
+
+@pytest.mark.parametrize("name", ["rosenbrock", "bounded_quadratic", "equality_qp", "disc",
+                                  "closest_flat", "mves", "weights"])
+def test_ipopt_and_nlopt_agree(name):
+    problem = _problem(name)
+    a = solve(problem, "ipopt", {"tol": 1e-10})
+    b = solve(problem, "nlopt:LD_SLSQP", {"maxtime": 20})
+    assert a.ok and b.ok
+    scale = max(1.0, abs(a.objective)) if name in HAND_MADE else abs(a.objective)
+    assert abs(a.objective - b.objective) <= 1e-5 * scale, (a.objective, b.objective)
+    assert b.constraint_violation <= 1e-6
+
+
+def test_flat_solvers_agree_with_alternating():
+    problem = synthetic("closest_flat")
+    ref = solve(problem, "alternating", {"tol": 1e-12, "max_iter": 5000})
+    for s in ("nlopt:LD_LBFGS", "ipopt"):
+        r = solve(problem, s)
+        assert r.ok
+        assert abs(r.objective - ref.objective) <= 1e-5 * ref.objective
+    # and every one of them improves on the PCA start
+    assert ref.objective < 0.9 * problem.evaluate(problem.x0)
+
+
+@pytest.mark.parametrize("name", ["rosenbrock", "disc", "equality_qp", "closest_flat", "mves",
+                                  "weights"])
+def test_nlopt_gradients_match_finite_differences(name):
+    problem = _problem(name)
+    objective, constraints = gradient_callbacks(problem)
+    rng = np.random.default_rng(1)
+    x = problem.x0 + 1e-2 * rng.standard_normal(problem.n) * np.maximum(1, np.abs(problem.x0))
+    f, grad = objective(x)
+    assert f == pytest.approx(problem.evaluate(x), rel=1e-13, abs=1e-15)
+    g, jac = constraints(x)
+    assert np.allclose(g, problem.constraints(x), rtol=1e-13, atol=1e-14)
+    assert jac.shape == (problem.m, problem.n)
+    # central differences along a few random directions (and the coordinate axes if small)
+    dirs = [rng.standard_normal(problem.n) for _ in range(4)]
+    if problem.n <= 20:
+        dirs += list(np.eye(problem.n))
+    for d in dirs:
+        d = d / np.linalg.norm(d)
+        h = 1e-6 * max(1.0, np.linalg.norm(x))
+        fd = (problem.evaluate(x + h * d) - problem.evaluate(x - h * d)) / (2 * h)
+        assert grad @ d == pytest.approx(fd, rel=1e-5, abs=1e-7 * max(1.0, abs(f)))
+        if problem.m:
+            gd = (problem.constraints(x + h * d) - problem.constraints(x - h * d)) / (2 * h)
+            assert np.allclose(jac @ d, gd, rtol=1e-5, atol=1e-7)
+
+
+# ---------------------------------------------------------------------------
+# nlopt specifics
+
+
+@pytest.mark.parametrize("algo", ["LD_MMA", "LD_CCSAQ", "LD_LBFGS"])
+def test_nlopt_refuses_equalities_naming_the_alternatives(algo):
+    with pytest.raises(SolverError) as err:
+        solve(HAND_MADE["equality_qp"](), f"nlopt:{algo}")
+    msg = str(err.value)
+    assert "1 equality" in msg and "LD_SLSQP" in msg and "AUGLAG" in msg and algo in msg
+
+
+def test_nlopt_lbfgs_refuses_inequalities():
+    with pytest.raises(SolverError, match=r"1 inequality constraints.*bounds only.*LD_MMA"):
+        solve(HAND_MADE["disc"](), "nlopt:LD_LBFGS")
+
+
+def test_nlopt_auglag_variants_take_equalities():
+    p = HAND_MADE["equality_qp"]()
+    for s in ("nlopt:AUGLAG", "nlopt:AUGLAG:LD_MMA", "nlopt:AUGLAG_EQ"):
+        r = solve(p, s, {"maxeval": 20000})
+        assert np.allclose(r.x, p.solution, atol=1e-4), (s, r.x, r.message)
+        assert r.constraint_violation <= 1e-6
+    assert solve(p, "nlopt:AUGLAG:LD_MMA").solver == "nlopt:AUGLAG:LD_MMA"
+    assert solve(p, "nlopt:AUGLAG").options["local"] == "LD_LBFGS"
+
+
+def test_nlopt_unknown_names_and_options():
+    p = HAND_MADE["rosenbrock"]()
+    with pytest.raises(SolverError, match="unknown or unsupported algorithm 'LD_FOO'.*LD_SLSQP"):
+        solve(p, "nlopt:LD_FOO")
+    with pytest.raises(SolverError, match="no algorithm given"):
+        solve(p, "nlopt")
+    with pytest.raises(SolverError, match="unknown option.*max_iter"):
+        solve(p, "nlopt:LD_LBFGS", {"max_iter": 3})
+    with pytest.raises(SolverError, match="takes no local algorithm"):
+        solve(p, "nlopt:LD_SLSQP:LD_MMA")
+
+
+def test_nlopt_refuses_a_dense_jacobian_too_large_with_its_size():
+    p = synthetic("mves")  # 279 rows x 9 variables x 8 bytes = 0.02 MB
+    with pytest.raises(SolverError) as err:
+        solve(p, "nlopt:AUGLAG", {"max_dense_bytes": 10_000})
+    msg = str(err.value)
+    assert "constraint Jacobian 279 rows x 9 variables" in msg and "ipopt" in msg
+    assert "max_dense_bytes = 0.0 MB" in msg
+    # SLSQP also holds an n x n quasi-Newton matrix: the weights problem's 276 variables
+    w = synthetic("weights")
+    with pytest.raises(SolverError, match=r"SLSQP work arrays \(276 variables\)"):
+        solve(w, "nlopt:LD_SLSQP", {"max_dense_bytes": 1_000_000})
+    # the default (2 GiB) refuses SLSQP on a cat-sized weights problem (72,070 variables)
+    from hsis_nlp.backends.nlopt import _memory_estimate
+
+    assert _memory_estimate("LD_SLSQP", None, 72070, 7207)[0] > 2 * 1024 ** 3
+    assert _memory_estimate("LD_MMA", None, 16, 7207 * 4)[0] == 8 * 16 * 7207 * 4
+
+
+def test_nlopt_default_limits_are_set():
+    r = solve(HAND_MADE["rosenbrock"](), "nlopt:LD_MMA")
+    assert r.options["maxeval"] == 5000 and r.options["maxtime"] == 600
+    with pytest.raises(SolverError, match="set maxeval or maxtime"):
+        solve(HAND_MADE["rosenbrock"](), "nlopt:LD_MMA", {"maxeval": 0, "maxtime": 0})
+
+
+def test_nlopt_status_mapping_of_limits():
+    p = HAND_MADE["rosenbrock"]()
+    r = solve(p, "nlopt:LD_MMA", {"maxeval": 7})
+    assert r.status is Status.ITERATION_LIMIT and r.native_status == "MAXEVAL_REACHED"
+    assert r.evaluations == 7 and not r.ok
+    # a limit still returns the best point, not the start
+    assert r.objective < p.evaluate(p.x0)
+
+
+def test_nlopt_nan_objective_stops_and_reports():
+    x = ca.MX.sym("x", 2)
+    p = Problem(stage="test", x=x, f=ca.sqrt(x[0]) + x[1] ** 2, g=None, lbx=None, ubx=None,
+                lbg=None, ubg=None, x0=[-1.0, 1.0])
+    t = time.perf_counter()
+    r = solve(p, "nlopt:LD_LBFGS", {"maxeval": 50})
+    assert time.perf_counter() - t < 10
+    assert not r.ok
+    assert np.isnan(r.objective) or r.status is Status.NUMERICAL_TROUBLE
+
+
+def test_nlopt_roundoff_limited_keeps_its_point():
+    # |x - 1| has a kink at the solution: SLSQP stops there with ROUNDOFF_LIMITED,
+    # which the python binding raises by default (losing the point)
+    x = ca.MX.sym("x", 3)
+    p = Problem(stage="test", x=x, f=ca.sum1(ca.fabs(x - 1)), g=None, lbx=None, ubx=None,
+                lbg=None, ubg=None, x0=[0.3, -2.0, 5.0])
+    r = solve(p, "nlopt:LD_SLSQP", {"ftol_rel": 0, "xtol_rel": 0})
+    assert r.native_status == "ROUNDOFF_LIMITED"
+    assert r.status is Status.NUMERICAL_TROUBLE and "point is kept" in r.message
+    assert np.allclose(r.x, 1.0, atol=1e-6) and r.objective < 1e-5
+
+
+def test_nlopt_invalid_arguments_become_an_error_result():
+    x = ca.MX.sym("x", 2)
+    p = Problem(stage="test", x=x, f=ca.sumsqr(x), g=None, lbx=[0.0, 2.0], ubx=[1.0, 1.0],
+                lbg=None, ubg=None, x0=[0.5, 1.5])
+    r = solve(p, "nlopt:LD_SLSQP")
+    assert r.status is Status.ERROR
+    assert "invalid arguments" in r.message and "lbx[1] = 2.0 > ubx[1] = 1.0" in r.message
+    assert np.array_equal(r.x, [0.5, 1.5]) and r.objective == p.evaluate(r.x)
+    q = Problem(stage="test", x=x, f=ca.sumsqr(x), g=x[0], lbx=None, ubx=None,
+                lbg=[1.0], ubg=[0.0], x0=[0.5, 1.5])
+    r = solve(q, "nlopt:LD_SLSQP")
+    assert r.status is Status.ERROR and "lbg[0] = 1.0 > ubg[0] = 0.0" in r.message
+    r = solve(HAND_MADE["rosenbrock"](), "nlopt:LD_LBFGS", x0=[np.nan, 0.0])
+    assert r.status is Status.ERROR and "x0[0] = nan is not finite" in r.message
+
+
+def test_nlopt_moves_x0_into_the_bounds():
+    p = HAND_MADE["bounded_quadratic"]()
+    r = solve(p, "nlopt:LD_LBFGS", x0=[5.0, 0.0, 0.0])
+    assert r.ok and "x0 moved into the bounds at 1 entries" in r.message
+    assert np.allclose(r.x, p.solution, atol=1e-6)
+
+
+class _Boom(ca.Callback):
+    """f(x) = sum x^2 that raises where x[0] < 0.5 (the minimum is at 0)."""
+
+    def __init__(self):
+        ca.Callback.__init__(self)
+        self.construct("boom", {"enable_fd": True})
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(2, 1)
+
+    def eval(self, arg):
+        if float(arg[0][0]) < 0.5:
+            raise ValueError("boom from the callback")
+        return [ca.sumsqr(arg[0])]
+
+
+def test_nlopt_exception_in_a_callback_is_an_error_result():
+    cb = _Boom()
+    x = ca.MX.sym("x", 2)
+    p = Problem(stage="test", x=x, f=cb(x), g=None, lbx=None, ubx=None, lbg=None, ubg=None,
+                x0=[1.0, 1.0])
+    r = solve(p, "nlopt:LD_LBFGS")
+    assert r.status is Status.ERROR
+    assert "exception in a callback" in r.message and "boom from the callback" in r.message
+    # the best point seen before the exception is kept, evaluated by the Problem
+    assert r.x[0] >= 0.5 and r.objective == p.evaluate(r.x) < 2.0
+
+
+def test_nlopt_history_of_an_unconstrained_problem_is_the_running_minimum():
+    p = HAND_MADE["rosenbrock"]()
+    r = solve(p, "nlopt:LD_LBFGS")
+    f = np.array([h[1] for h in r.history])
+    assert len(f) == r.evaluations
+    assert np.all(np.diff(f) <= 0)
+    assert f[-1] == pytest.approx(r.objective, abs=1e-12)
+    assert f[0] == pytest.approx(p.evaluate(p.x0))
+
+
+def test_alternating_refuses_constrained_stages():
+    with pytest.raises(SolverError, match="closest-flat problems only"):
+        solve(synthetic("weights"), "alternating")
