@@ -156,9 +156,21 @@ def _run_dembones(rest, poses, faces, H, nnz, out):
     return rig
 
 
+def _library_revision():
+    """Git revision of the library as this run imports it (others may commit meanwhile)."""
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO,
+                             capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "hsis_nlp"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return rev + ("+uncommitted" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
 def worker(spec_path, result_path):
     spec = json.loads(Path(spec_path).read_text())
-    out = {"ok": False}
+    out = {"ok": False, "library": _library_revision()}
     try:
         from hsis_nlp import evaluate, load_animation
         from hsis_nlp.data import dataset_paths
@@ -470,7 +482,7 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
     rows = summarise(runs_done, refs)
     targets = check_targets(rows)
     info = dict(info)
-    info["loadavg_end"] = list(os.getloadavg())
+    info.setdefault("loadavg_end", list(os.getloadavg()))
     status = "complete" if complete else f"PARTIAL: {len(runs_done)} of {len(planned)} runs done"
     md = [f"# Benchmark: hsis skin vs Dem Bones vs published values ({status})", ""]
     md.append(f"Command: `python benchmarks/run.py {' '.join(argv)}`; {info['date']}"
@@ -503,6 +515,14 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
     md.append("")
     md.append(stage_table(runs_done))
     md.append("")
+    libs = {}
+    for r in runs_done:
+        if r["method"] == "hsis":
+            libs.setdefault(r.get("library") or "not recorded", []).append(f"{r['dataset']} {r['handles']}")
+    md.append("Library revision of the `skin` runs (read by each run when it started; other "
+              "engineers commit meanwhile): "
+              + "; ".join(f"{lib}: {', '.join(cs)}" for lib, cs in libs.items()) + ".")
+    md.append("")
     warn = [(f"{r['dataset']} {r['handles']}", w) for r in runs_done
             if r["method"] == "hsis" for w in r.get("warnings", [])]
     if warn:
@@ -520,7 +540,7 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
         fields = ["dataset", "handles", "method", "nnz", "omp_threads", "ok", "kept_in_table",
                   "method_seconds", "process_seconds", "peak_mib", "rss_before_method_mib",
                   "e_rms", "max_distance", "weights_per_vertex", "bones", "check", "error",
-                  "hsis_published", "ssd_affine", "ssdr", "load_seconds"]
+                  "hsis_published", "ssd_affine", "ssdr", "load_seconds", "library"]
         wr = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
         wr.writeheader()
         kept = set()
@@ -537,7 +557,7 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
                 for row in rows)
             wr.writerow(d)
     (out_dir / f"{name}.json").write_text(json.dumps(
-        {"status": status, "machine": info, "runs": runs_done, "table": rows,
+        {"status": status, "argv": argv, "machine": info, "runs": runs_done, "table": rows,
          "targets": [{"target": t, "met": m, "detail": d} for t, m, d in targets]}, indent=1))
     return rows, targets
 
@@ -602,9 +622,12 @@ def main(argv=None):
         old = json.loads((out_dir / f"{name}.json").read_text())
         wanted = {run_key(p) for p in planned}
         done = [r for r in old["runs"] if run_key(r) in wanted]
-        info["resumed"] = f"started {old['machine']['date']}, resumed {info['date']}"
-        info["date"] = old["machine"]["date"]
-        info["loadavg_start"] = old["machine"].get("loadavg_start", info["loadavg_start"])
+        now = info["date"]
+        info = dict(old["machine"])
+        if len({run_key(r) for r in done}) < len(planned):
+            info["resumed"] = (info.get("resumed", "") + f"; resumed {now}").lstrip("; ")
+            info.pop("loadavg_end", None)
+        raw_argv = old.get("argv", raw_argv)
         for r in done:
             if r["method"] != "hsis" and r.get("ok"):
                 first_time.setdefault((r["dataset"], r["handles"], r["method"]), r["process_seconds"])

@@ -15,3 +15,4 @@ from .rig import Rig, lbs, load_rig, save_rig, read_skin_text, write_skin_text  
 from .metrics import evaluate, e_rms  # noqa: F401,E402
 from .pipeline import skin  # noqa: F401,E402
 from .backends import solve  # noqa: F401,E402
+from .problem_file import load_problem, save_problem  # noqa: F401,E402

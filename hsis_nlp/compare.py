@@ -1,7 +1,9 @@
 """Many solvers on many problems: one table (Markdown and CSV) and a plot per problem.
 
->>> rows = compare([problem], ["ipopt", "nlopt:LD_SLSQP", "alternating"])
->>> write_outputs(rows, "results/compare-suite")
+::
+
+    rows = compare([problem], ["ipopt", "nlopt:LD_SLSQP", "alternating"])
+    write_outputs(rows, "results/compare-suite")
 
 Every solver runs on every problem from the problem's own initial point. A
 solver that cannot take a problem (``alternating`` on a constrained stage,

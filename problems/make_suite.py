@@ -39,6 +39,12 @@ CASES = {
 REFERENCE_SOLVES = {
     "closest_flat": [
         ("alternating", {"max_iter": 50000, "tol": 1e-15, "max_time": 300}),
+        # alternating does not fix the gauge: after a few thousand sweeps the basis B
+        # grows ill-conditioned and the Problem's objective at its point rises above
+        # its own energy (creature-h5: 0.0071483 at 1,000 sweeps, 0.0071541 at 3,879),
+        # so shorter runs are candidates too
+        ("alternating", {"max_iter": 1000, "tol": 1e-15}),
+        ("alternating", {"max_iter": 2000, "tol": 1e-15}),
         ("nlopt:LD_LBFGS", {"ftol_rel": 1e-15, "xtol_rel": 1e-14, "maxeval": 50000,
                             "maxtime": 300}),
         # exact-Hessian IPOPT is very slow on the flat (minutes per few iterations at
@@ -68,13 +74,17 @@ FEASIBLE = 1e-6
 STAGE_FILE = {"closest_flat": "flat", "mves": "mves", "weights": "weights"}
 
 
-def reference(problem, say, previous=None):
-    """The best feasible converged solve of ``REFERENCE_SOLVES``, and every candidate.
+def reference(problem, say, previous=None, only=None):
+    """The best feasible solve of ``REFERENCE_SOLVES``, and every candidate.
 
-    ``previous`` (a manifest's reference) is kept when no candidate beats it.
+    A candidate counts if it converged, or stopped at its iteration limit (the
+    short alternating runs); ``previous`` (a manifest's reference) is kept when
+    no candidate beats it; ``only`` restricts the candidates to those solvers.
     """
     best, candidates = None, []
     for solver, opts in REFERENCE_SOLVES[problem.stage]:
+        if only and solver not in only:
+            continue
         res = solve(problem, solver, opts)
         cand = {"solver": solver, "options": opts, "status": res.status.value,
                 "objective": res.objective, "constraint_violation": res.constraint_violation,
@@ -82,7 +92,8 @@ def reference(problem, say, previous=None):
         candidates.append(cand)
         say(f"    {solver:<16} {res.status.value:<16} f={res.objective:.12g} "
             f"viol={res.constraint_violation:.1e} {res.seconds:.2f} s")
-        if res.ok and res.constraint_violation <= FEASIBLE and (
+        usable = res.ok or res.status.value == "iteration_limit"
+        if usable and res.constraint_violation <= FEASIBLE and (
                 best is None or res.objective < best.objective):
             best = res
     if previous is not None and (best is None or previous["objective"] <= best.objective):
@@ -107,6 +118,8 @@ def main(argv=None):
                     choices=sorted(REFERENCE_SOLVES),
                     help="do not rebuild: run the reference solves of STAGE on the saved "
                     "files again and keep the lower of the old and new reference")
+    ap.add_argument("--solver", action="append",
+                    help="with --refresh: run only these reference solvers")
     args = ap.parse_args(argv)
     # one BLAS thread, as hsis skin and hsis compare use (small products, shared machine)
     from threadpoolctl import threadpool_limits
@@ -118,7 +131,7 @@ def main(argv=None):
 def _run(args):
     out = Path(args.out)
     if args.refresh:
-        return refresh(out, args.only or list(CASES), args.refresh)
+        return refresh(out, args.only or list(CASES), args.refresh, args.solver)
     for case in args.only or CASES:
         kw = CASES[case]
         anim = make_animation(**kw)
@@ -143,7 +156,7 @@ def _run(args):
     return 0
 
 
-def refresh(out, cases, stages):
+def refresh(out, cases, stages, only=None):
     """Re-run the reference solves on saved files; rewrite a manifest's reference if beaten."""
     import json
 
@@ -154,13 +167,15 @@ def refresh(out, cases, stages):
             path = out / f"{case}-{STAGE_FILE[stage]}.json"
             prob = load_problem(path)
             print(f"{path.name}: {prob.describe()}")
-            ref, cands = reference(prob, print, previous=prob.reference)
+            ref, cands = reference(prob, print, previous=prob.reference, only=only)
             m = json.loads(path.read_text())
             m["reference"] = ref
             old = m["provenance"].get("reference_candidates", [])
-            seen = {json.dumps(c, sort_keys=True) for c in old}
+            key = lambda c: json.dumps({k: v for k, v in c.items() if k != "seconds"},  # noqa: E731
+                                       sort_keys=True)
+            seen = {key(c) for c in old}
             m["provenance"]["reference_candidates"] = old + [
-                c for c in cands if json.dumps(c, sort_keys=True) not in seen]
+                c for c in cands if key(c) not in seen]
             path.write_text(_dumps(m) + "\n")
     return 0
 

@@ -193,6 +193,7 @@ def test_recipes_name_shared_datasets():
     assert all(r["dataset"] in DATASETS and r["stage"] == "closest_flat" for r in recipes)
 
 
+@pytest.mark.shared_data
 def test_recipe_compiles_into_the_cache_once(shared_data, tmp_path, monkeypatch):
     recipe = tmp_path / "recipe-cylinder-4.json"
     recipe.write_text(json.dumps({"format": "hsis_nlp.recipe", "format_version": 1,
