@@ -17,6 +17,17 @@ BACKENDS = {
 }
 
 
+def coerce_option(v):
+    """An option value from the command line: ``"100"`` -> 100, ``"1e-8"`` -> 1e-08, else as given."""
+    if isinstance(v, str):
+        for cast in (int, float):
+            try:
+                return cast(v)
+            except ValueError:
+                pass
+    return v
+
+
 def parse_solver(name):
     """Split ``"nlopt:LD_SLSQP"`` into ``("nlopt", "LD_SLSQP")``; check the name."""
     base, _, algo = str(name).partition(":")

@@ -7,6 +7,7 @@ import numpy as np
 
 import casadi as ca
 
+from . import coerce_option
 from ..errors import SolverError
 from ..result import Result, Status
 
@@ -38,17 +39,6 @@ DEFAULTS = {"print_level": 0, "linear_solver": "mumps", "sb": "yes"}
 _LINEAR_SOLVERS = ("mumps", "spral")
 
 
-def _coerce(v):
-    """Option strings from the command line to numbers where they look like numbers."""
-    if isinstance(v, str):
-        for cast in (int, float):
-            try:
-                return cast(v)
-            except ValueError:
-                pass
-    return v
-
-
 def build(problem, options=None):
     """The ``casadi.nlpsol`` solver of ``problem`` for ``options`` (cached on the problem).
 
@@ -60,7 +50,7 @@ def build(problem, options=None):
         plus ``"casadi.*"`` keys for the nlpsol plugin itself.
     """
     opts = dict(DEFAULTS)
-    opts.update({k: _coerce(v) for k, v in (options or {}).items()})
+    opts.update({k: coerce_option(v) for k, v in (options or {}).items()})
     if opts.get("linear_solver") not in _LINEAR_SOLVERS:
         raise SolverError(
             f"ipopt: linear_solver={opts.get('linear_solver')!r} is not in this build; "

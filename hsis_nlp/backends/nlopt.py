@@ -47,6 +47,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from . import coerce_option
 from ..errors import SolverError
 from ..result import Result, Status
 
@@ -116,17 +117,6 @@ _STATUS = {
     -4: Status.NUMERICAL_TROUBLE,
     -5: Status.ERROR,
 }
-
-
-def _coerce(v):
-    """Option strings from the command line to numbers where they look like numbers."""
-    if isinstance(v, str):
-        for cast in (int, float):
-            try:
-                return cast(v)
-            except ValueError:
-                pass
-    return v
 
 
 def parse_algorithm(algorithm):
@@ -422,7 +412,7 @@ def solve(problem, options=None, x0=None, algorithm=None):
         raise SolverError("nlopt: the nlopt package is not installed (pip install nlopt)")
     name, local = parse_algorithm(algorithm)
     solver = f"nlopt:{name}" + (f":{local}" if local else "")
-    given = {k: _coerce(v) for k, v in (options or {}).items()}
+    given = {k: coerce_option(v) for k, v in (options or {}).items()}
     unknown = sorted(set(given) - _ALL_OPTIONS)
     if unknown:
         raise SolverError(
