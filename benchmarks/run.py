@@ -216,6 +216,7 @@ def run_child(spec, env_extra, timeout=None):
         spec_path.write_text(json.dumps(spec))
         env = dict(os.environ)
         env.update(env_extra)
+        library = _library_revision()  # kept for runs stopped before they report
         t0 = time.perf_counter()
         proc = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--worker", str(spec_path),
@@ -245,6 +246,7 @@ def run_child(spec, env_extra, timeout=None):
             res["timed_out"] = True
         elif not res.get("ok") and "error" not in res:
             res["error"] = f"worker exited with code {proc.returncode}"
+        res.setdefault("library", library)
         res["process_seconds"] = wall
         res["peak_mib"] = ru.ru_maxrss / 1024.0
         res["env"] = env_extra
