@@ -17,6 +17,7 @@ from . import __version__
 from .backends import solve
 from .bilinear import flat_coordinates, reconstruct, vertex_matrices
 from .errors import HsisError
+from .result import Status
 from .metrics import evaluate
 from .mesh import one_ring
 from .rig import Rig
@@ -28,14 +29,20 @@ from .stages.weights import solve_weights
 
 #: default solver options of each stage (merged under the user's)
 FLAT_DEFAULTS = {
-    "alternating": {"max_iter": 200, "tol": 1e-6, "max_time": 60.0},
+    # 200 sweeps on a quarter of the vertices, then 40 on all (see backends/alternating)
+    "alternating": {"max_iter": 40, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
+                    "warmup_iter": 200},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
 }
 MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive"}
 MVES_LOOSE = {"tol": 1e-4, "acceptable_tol": 1e-3}
+#: first round: IPOPT from the regular initial simplex (interior); measured on cat, lion,
+#: horse H=10: 24-36 first-round iterations instead of 59-114 with the adaptive default
+MVES_FIRST = {"mu_init": 1e-2, "mu_strategy": "monotone"}
+#: later rounds: from the last simplex, enlarged to be interior, with its multipliers
 MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
              "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
-             "mu_init": 1e-4}
+             "mu_init": 1e-4, "mu_strategy": "monotone"}
 
 
 def normalisation(rest):
@@ -121,8 +128,9 @@ def _transforms(X, P):
 
 
 def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
-         flat_options=None, mves_options=None, outlier_fraction=0.0, refine_tol=1e-4,
-         refine_max_iter=50, seed=0, progress=None, problems_out=None, blas_threads=1):
+         flat_options=None, mves_options=None, outlier_fraction=0.0, refine_tol=1e-3,
+         refine_max_iter=50, seed=0, progress=None, problems_out=None, blas_threads=1,
+         mves_time_limit=180.0):
     """Inverse LBS: recover a rig with ``handles`` affine handles from an animation.
 
     Parameters
@@ -152,6 +160,10 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         ``progress(stage, message)``.
     problems_out : list, optional
         If a list, the stage Problems solved are appended to it (for saving).
+    mves_time_limit : float or None
+        Seconds after which the MVES starts no new working-set round; points
+        still outside are then enclosed by enlarging the simplex (exact
+        weights, not the minimum volume; reported as a warning).
     blas_threads : int or None
         BLAS threads while skinning. The products here are small and many:
         measured on cat-poses (2 cores, shared), one thread ran the flat
@@ -166,12 +178,13 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         error, flat lower bound, compression ratio, options and versions.
     """
     if blas_threads is not None:
-        from threadpoolctl import threadpool_limits
+        from .threads import limited_threads
 
-        with threadpool_limits(limits=int(blas_threads), user_api="blas"):
+        with limited_threads(blas_threads):
             return skin(rest, poses, faces, handles, refine, flat_solver, flat_options,
                         mves_options, outlier_fraction, refine_tol, refine_max_iter, seed,
-                        progress, problems_out, blas_threads=None)
+                        progress, problems_out, blas_threads=None,
+                        mves_time_limit=mves_time_limit)
     say = progress or (lambda stage, msg: None)
     t_all = time.perf_counter()
     rest, poses, faces, H = check_inputs(rest, poses, faces, handles)
@@ -214,7 +227,14 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
     else:
         say("closest flat", f"{flat_solver} on {flat.n} variables ...")
         res = solve(flat, flat_solver, fopts)
-    if not res.ok:
+    if base == "alternating" and res.status is Status.ITERATION_LIMIT:
+        # the sweep budget is the designed stop of ALS (it has no optimality test):
+        # say how fast E was still falling, so that the user can judge more sweeps
+        h = [e for _, e in res.history[-6:]]
+        rate = (h[0] - h[-1]) / max(h[0], 1e-300) / max(len(h) - 1, 1) if len(h) > 1 else 0.0
+        say("closest flat", f"sweep budget used ({res.message}); E was still falling by "
+            f"{rate:.1e} per sweep: --flat-option max_iter=N for more")
+    elif not res.ok:
         msg = (f"closest flat: {res.solver} stopped with status {res.status.value} "
                f"({res.message}); continuing from its best point")
         report["warnings"].append(msg)
@@ -240,11 +260,16 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
     simplex = enclosing_simplex(
         z, lambda prob, x0, loose, lam_g0: solve(
             prob, "ipopt",
-            {**mopts, **(MVES_LOOSE if loose else {}), **(MVES_WARM if lam_g0 is not None else {})},
+            {**MVES_IPOPT, **(MVES_LOOSE if loose else {}),
+             **(MVES_WARM if lam_g0 is not None else MVES_FIRST), **(mves_options or {})},
             x0=x0, lam_g0=lam_g0),
-        outlier_fraction=outlier_fraction, seed=seed,
+        outlier_fraction=outlier_fraction, seed=seed, max_time=mves_time_limit,
         progress=lambda m: say("mves", m),
     )
+    if not simplex.complete:
+        msg = f"mves: {simplex.message}"
+        report["warnings"].append(msg)
+        say("mves", msg)
     last = simplex.results[-1]
     if not last.ok:
         msg = f"mves: ipopt stopped with status {last.status.value} ({last.message})"
@@ -255,6 +280,8 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
     st["mves"] = {
         "seconds": time.perf_counter() - t,
         "rounds": len(simplex.results),
+        "complete": bool(simplex.complete),
+        "message": simplex.message,
         "working_set": int(simplex.working_set.size),
         "excluded": int(simplex.excluded.size),
         "status": last.status.value,
@@ -306,6 +333,7 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
             "handles": H, "refine": bool(refine), "flat_solver": flat_solver,
             "flat_options": fopts, "mves_options": mopts, "outlier_fraction": outlier_fraction,
             "refine_tol": refine_tol, "refine_max_iter": refine_max_iter, "seed": seed,
+            "mves_time_limit": mves_time_limit,
         },
         "versions": _versions(),
     })

@@ -309,3 +309,23 @@ def test_nlopt_history_of_an_unconstrained_problem_is_the_running_minimum():
 def test_alternating_refuses_constrained_stages():
     with pytest.raises(SolverError, match="closest-flat problems only"):
         solve(synthetic("weights"), "alternating")
+
+
+def test_alternating_warm_up_on_a_subsample_then_every_vertex():
+    problem = synthetic("closest_flat")
+    n = problem.structure["vb"].shape[0]
+    base = {"max_iter": 30, "tol": 0.0, "warmup_min_vertices": 10}
+    cold = solve(problem, "alternating", base)
+    warm = solve(problem, "alternating", {**base, "warmup_fraction": 0.5, "warmup_iter": 60})
+    assert f"warm-up sweeps on {round(n / 2)} of {n} vertices" in warm.message
+    assert "warm-up" not in cold.message
+    assert warm.objective <= problem.evaluate(problem.x0)
+    # the history is one point per sweep (plus the start and the end of the warm-up), in time order
+    t = [s for s, _ in warm.history]
+    assert t == sorted(t) and len(warm.history) == 30 + 2
+    # too few vertices in the subsample: no warm-up at all
+    small = solve(problem, "alternating", {**base, "warmup_fraction": 0.5,
+                                           "warmup_min_vertices": n})
+    assert "warm-up" not in small.message
+    with pytest.raises(SolverError, match=r"warmup_fraction must be in \[0, 1\]"):
+        solve(problem, "alternating", {"warmup_fraction": 1.5})

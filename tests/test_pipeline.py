@@ -57,6 +57,20 @@ def test_refinement_does_not_increase_the_error(small):
     assert "refine" not in plain["stages"]
 
 
+def test_mves_time_limit_is_a_warning_and_the_rig_stays_exact_on_the_flat():
+    anim = make_animation(n_handles=6, n_poses=6, shape="creature", resolution=14, seed=4,
+                          noise=1e-3)
+    kw = dict(handles=6, refine=False, flat_options={"max_iter": 30})
+    _, full = skin(anim.rest, anim.poses, anim.faces, **kw)
+    _, cut = skin(anim.rest, anim.poses, anim.faces, mves_time_limit=0.0, **kw)
+    assert full["stages"]["mves"]["complete"] and not full["warnings"]
+    assert not cut["stages"]["mves"]["complete"]
+    assert any("mves: time limit" in w and "enlarged" in w for w in cut["warnings"])
+    # an enclosing simplex, however large, gives exact barycentric weights: the flat's error
+    assert cut["e_rms"] == pytest.approx(cut["flat_lower_bound_e_rms"], rel=1e-6, abs=1e-9)
+    assert cut["stages"]["mves"]["log_volume"] > full["stages"]["mves"]["log_volume"]
+
+
 def test_deterministic(small):
     kw = dict(handles=3, flat_options={"max_iter": 20}, refine_max_iter=3)
     a, _ = skin(small.rest, small.poses, small.faces, **kw)

@@ -148,3 +148,77 @@ def test_batched_weights_match_ipopt_on_the_same_qp(anim):
     assert prob.evaluate(w.ravel()) <= res.objective + 1e-7
     assert prob.constraint_violation(w.ravel()) < 1e-10
     assert P == 4
+
+
+@pytest.mark.parametrize("k", [1, 2, 5, 9])
+def test_initial_simplex_is_regular_and_encloses_every_point(k):
+    from hsis_nlp.stages.mves import initial_simplex
+
+    z = np.random.default_rng(k).standard_normal((300, k)) * 3 + 1
+    A, b = initial_simplex(z)
+    w = barycentric(A, b, z)
+    assert w.min() > 0
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+    # regular: all edges of the simplex have the same length
+    S = simplex_vertices(A, b)
+    d = np.linalg.norm(S[:, None] - S[None], axis=2)[np.triu_indices(k + 1, 1)]
+    np.testing.assert_allclose(d, d[0], rtol=1e-10)
+
+
+def test_mves_hess_lag_matches_the_dense_formula_and_finite_differences():
+    import casadi as ca
+
+    from hsis_nlp.stages.mves import MvesHessLag
+
+    H = 4
+    A = np.random.default_rng(1).standard_normal((H, H)) + 3 * np.eye(H)
+    hl = MvesHessLag(H, 3)
+    T = np.asarray(ca.DM(hl(A.ravel(order="F"), ca.DM(0, 1), 2.5, np.zeros(3))))
+    assert np.allclose(T, np.triu(T))  # upper triangle only
+    full = T + np.triu(T, 1).T
+    # Hessian of 2.5 * (-log|det A|) by central differences of its gradient -A^{-T}
+    x = A.ravel(order="F")
+
+    def grad(v):
+        return -2.5 * np.linalg.inv(v.reshape(H, H, order="F")).T.ravel(order="F")
+
+    e = 1e-6
+    fd = np.column_stack([(grad(x + e * u) - grad(x - e * u)) / (2 * e) for u in np.eye(H * H)])
+    np.testing.assert_allclose(full, fd, atol=1e-6)
+
+
+def test_mves_problem_with_a_facet_subset_has_only_those_constraints():
+    rng = np.random.default_rng(4)
+    z = rng.standard_normal((30, 2))
+    mask = np.zeros((30, 3), bool)
+    mask[::2, 0] = True
+    mask[1::3, 2] = True
+    prob = mves_problem(z, facets=mask)
+    assert prob.m == int(mask.sum()) + 3  # the pairs plus the H sum-to-one rows
+    with pytest.raises(ProblemError, match=r"facets must be \(30, 3\)"):
+        mves_problem(z, facets=mask[:, :2])
+
+
+def test_mves_point_pairs_and_whole_points_both_enclose_everything():
+    rng = np.random.default_rng(5)
+    k = 3
+    S = rng.standard_normal((k + 1, k))
+    z = rng.dirichlet(np.full(k + 1, 0.7), 1500) @ S
+    a = enclosing_simplex(z, _ipopt, whole_points=True)
+    b = enclosing_simplex(z, _ipopt, whole_points=False)
+    for r in (a, b):
+        assert r.complete
+        assert r.weights.min() > -1e-7
+    vol = lambda r: -np.linalg.slogdet(r.A)[1]  # noqa: E731
+    assert abs(vol(a) - vol(b)) < 1e-3
+
+
+def test_mves_time_limit_still_encloses_every_point():
+    rng = np.random.default_rng(6)
+    z = rng.standard_normal((2000, 4))
+    res = enclosing_simplex(z, _ipopt, max_time=0.0)
+    assert not res.complete
+    assert "time limit" in res.message and "enlarged" in res.message
+    assert len(res.results) == 1
+    assert res.weights.min() >= 0.0
+    np.testing.assert_allclose(res.weights.sum(axis=1), 1.0, atol=1e-12)

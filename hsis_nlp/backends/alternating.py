@@ -6,18 +6,28 @@ squares (a 4H x 4H normal matrix shared by all 3P rows). Each sweep cannot
 increase ``E``. With ``extrapolate`` (default) each sweep also tries the
 point ``W + alpha (W_new - W)`` and keeps it when it is lower (a line search
 along the sweep direction, which removes most of ALS's slow zig-zag).
+
+ALS needs many sweeps, and early sweeps need few vertices: with
+``warmup_fraction`` the first ``warmup_iter`` sweeps run on a fixed random
+subsample of the vertices (a quarter by default; the flat has
+``12 P H`` unknowns and each vertex gives ``3P`` equations, so a few
+thousand vertices pin it well), then the sweeps go on with every vertex
+from where the subsample left off. Measured on cat-poses H=10 (7207
+vertices): 200 sweeps on a quarter then 25 on all reach flat E_RMS 2.853
+in 2.0 s; 200 sweeps on all reach 2.830 in 5.9 s, 100 reach 2.959 in 3.0 s.
 """
 
 import time
 
 import numpy as np
 
-from ..bilinear import flat_coordinates, handles_given_coefficients
+from ..bilinear import flat_coordinates, flat_energy, handles_given_coefficients
 from ..errors import SolverError
 from ..result import Result, Status
 
 DEFAULTS = {"max_iter": 1000, "tol": 1e-8, "atol": 1e-15, "max_time": 600.0,
-            "extrapolate": True}
+            "extrapolate": True, "warmup_fraction": 0.0, "warmup_iter": 200,
+            "warmup_min_vertices": 1000, "seed": 0}
 
 
 def _flag(v):
@@ -26,33 +36,12 @@ def _flag(v):
     return bool(v)
 
 
-def solve(problem, options=None, x0=None, algorithm=None, callback=None):
-    """Alternating least squares on a problem with a ``flat_bilinear_lsq`` structure.
-
-    Options: ``max_iter``, ``tol`` (stop when the relative decrease of one
-    sweep is below it), ``atol`` (stop when the mean squared residual per
-    coordinate is below it: an exact fit), ``max_time`` (seconds),
-    ``extrapolate``.
-    ``callback(iteration, energy)`` is called after every sweep.
-    """
-    st = getattr(problem, "structure", None)
-    if not st or st.get("kind") != "flat_bilinear_lsq":
-        raise SolverError(
-            f"alternating: the {problem.stage} problem has no bilinear least-squares "
-            "structure; this back-end solves closest-flat problems only (use ipopt or nlopt)"
-        )
-    opts = dict(DEFAULTS)
-    opts.update(options or {})
-    max_iter, tol = int(opts["max_iter"]), float(opts["tol"])
-    max_time, extrap = float(opts["max_time"]), _flag(opts["extrapolate"])
-    vb, Y, to_W, to_x = st["vb"], st["Y"], st["to_W"], st["to_x"]
+def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=0, scale=1.0):
+    """ALS sweeps from ``W`` on the vertices ``vb``, ``Y``; returns the best point and why it stopped."""
     N = vb.shape[0]
-    x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
-    t0 = time.perf_counter()
-    W = to_W(x0)
     z, e = flat_coordinates(W, vb, Y)
     E = float(e.sum())
-    hist = [(0.0, E)]
+    hist = []
     alpha, status, message, it = 2.0, Status.ITERATION_LIMIT, "iteration limit", 0
     for it in range(1, max_iter + 1):
         Wn = handles_given_coefficients(np.column_stack([np.ones(N), z]), vb, Y)
@@ -70,21 +59,76 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
         dec = (E - En) / max(E, 1e-300)
         if En <= E:
             W, z, E = Wn, zn, En
-        hist.append((time.perf_counter() - t0, E))
+        hist.append((time.perf_counter(), E))
         if callback is not None:
-            callback(it, E)
+            callback(it0 + it, E * scale)
         if not np.isfinite(E):
             status, message = Status.NUMERICAL_TROUBLE, "energy not finite"
             break
-        if E <= float(opts["atol"]) * Y.size:
+        if E <= atol * Y.size:
             status, message = Status.SUCCESS, f"exact fit: mean squared residual {E / Y.size:.2e}"
             break
-        if dec < tol:
+        if 0 <= dec < tol:
             status, message = Status.SUCCESS, f"relative decrease {dec:.2e} < tol {tol:g}"
             break
-        if time.perf_counter() - t0 > max_time:
-            status, message = Status.TIME_LIMIT, f"time limit {max_time:g} s"
+        if time.perf_counter() > deadline:
+            status, message = Status.TIME_LIMIT, "time limit"
             break
+    return W, E, status, message, it, hist
+
+
+def solve(problem, options=None, x0=None, algorithm=None, callback=None):
+    """Alternating least squares on a problem with a ``flat_bilinear_lsq`` structure.
+
+    Options: ``max_iter`` (sweeps over every vertex), ``tol`` (stop when
+    the relative decrease of one sweep is below it), ``atol`` (stop when the
+    mean squared residual per coordinate is below it: an exact fit),
+    ``max_time`` (seconds, both phases), ``extrapolate``,
+    ``warmup_fraction`` (0 = no warm-up; else the fraction of the vertices
+    the first ``warmup_iter`` sweeps use, skipped when that is fewer than
+    ``warmup_min_vertices``), ``seed`` (of the subsample).
+    ``callback(iteration, energy)`` is called after every sweep (warm-up
+    sweeps report the subsample's energy scaled by ``N / n_sub``).
+    """
+    st = getattr(problem, "structure", None)
+    if not st or st.get("kind") != "flat_bilinear_lsq":
+        raise SolverError(
+            f"alternating: the {problem.stage} problem has no bilinear least-squares "
+            "structure; this back-end solves closest-flat problems only (use ipopt or nlopt)"
+        )
+    opts = dict(DEFAULTS)
+    opts.update(options or {})
+    max_iter, tol, atol = int(opts["max_iter"]), float(opts["tol"]), float(opts["atol"])
+    max_time, extrap = float(opts["max_time"]), _flag(opts["extrapolate"])
+    frac = float(opts["warmup_fraction"])
+    if not 0.0 <= frac <= 1.0:
+        raise SolverError(f"alternating: warmup_fraction must be in [0, 1], got {frac}")
+    vb, Y, to_W, to_x = st["vb"], st["Y"], st["to_W"], st["to_x"]
+    N = vb.shape[0]
+    x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
+    t0 = time.perf_counter()
+    deadline = t0 + max_time
+    W = to_W(x0)
+    E0 = flat_energy(W, vb, Y)
+    hist = [(0.0, E0)]
+    n_sub = int(round(frac * N))
+    warm_it = 0
+    if 0 < frac < 1 and n_sub >= int(opts["warmup_min_vertices"]) and int(opts["warmup_iter"]) > 0:
+        idx = np.sort(np.random.default_rng(int(opts["seed"])).permutation(N)[:n_sub])
+        Ws, _, _, _, warm_it, _ = _sweeps(W, vb[idx], Y[idx], int(opts["warmup_iter"]), 0.0,
+                                          atol, deadline, extrap, callback, scale=N / n_sub)
+        # keep the warm-up only if it helped the whole problem
+        Ew = flat_energy(Ws, vb, Y)
+        if Ew < E0:
+            W = Ws
+            hist.append((time.perf_counter() - t0, Ew))
+    W, E, status, message, it, h = _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap,
+                                           callback, it0=warm_it)
+    hist += [(t - t0, e) for t, e in h]
+    if status is Status.TIME_LIMIT:
+        message = f"time limit {max_time:g} s"
+    if warm_it:
+        message += f" (after {warm_it} warm-up sweeps on {n_sub} of {N} vertices)"
     seconds = time.perf_counter() - t0
     try:
         x = to_x(W)
@@ -102,7 +146,7 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
         native_status=status.value,
         message=message,
         iterations=it,
-        evaluations=2 * it + 1 if extrap else it + 1,
+        evaluations=(2 * it + 1 if extrap else it + 1),
         gradient_evaluations=0,
         seconds=seconds,
         options=opts,

@@ -1,0 +1,27 @@
+"""limited_threads: numpy's and CasADi's BLAS limited inside the block, restored after."""
+
+from threadpoolctl import threadpool_info
+
+from hsis_nlp.threads import _casadi_openblas, limited_threads
+
+
+def _numpy_blas_threads():
+    return [d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"]
+
+
+def test_limited_threads_limits_and_restores_both_libraries():
+    lib = _casadi_openblas()
+    assert lib is not None, "casadi ships libcasadi-tp-openblas on Linux wheels"
+    before_np, before_ca = _numpy_blas_threads(), lib.openblas_get_num_threads()
+    with limited_threads(1):
+        assert all(n == 1 for n in _numpy_blas_threads())
+        assert lib.openblas_get_num_threads() == 1
+    assert _numpy_blas_threads() == before_np
+    assert lib.openblas_get_num_threads() == before_ca
+
+
+def test_limited_threads_none_leaves_everything_alone():
+    lib = _casadi_openblas()
+    before = lib.openblas_get_num_threads()
+    with limited_threads(None):
+        assert lib.openblas_get_num_threads() == before
