@@ -34,8 +34,12 @@ FLAT_DEFAULTS = {
                     "warmup_iter": 200},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
 }
-MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive"}
-MVES_LOOSE = {"tol": 1e-4, "acceptable_tol": 1e-3}
+#: the constraints are linear: IPOPT may keep their Jacobians (measured 10-15% faster)
+MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive",
+              "jac_c_constant": "yes", "jac_d_constant": "yes"}
+#: rounds that grow the working set only need violators, not the optimum: capping them at
+#: 30 iterations measured 2.7x faster on cat-poses H=20 (176 s -> 66 s, volume as small)
+MVES_LOOSE = {"tol": 1e-4, "acceptable_tol": 1e-3, "max_iter": 30}
 #: first round: IPOPT from the regular initial simplex (interior); measured on cat, lion,
 #: horse H=10: 24-36 first-round iterations instead of 59-114 with the adaptive default
 MVES_FIRST = {"mu_init": 1e-2, "mu_strategy": "monotone"}
