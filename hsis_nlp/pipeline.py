@@ -275,7 +275,9 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         report["warnings"].append(msg)
         say("mves", msg)
     last = simplex.results[-1]
-    if not last.ok:
+    # the last solve is the strict final one only when every point was enclosed; after the
+    # time limit it is a capped growing round, and the time-limit warning says it all
+    if simplex.complete and not last.ok:
         msg = f"mves: ipopt stopped with status {last.status.value} ({last.message})"
         report["warnings"].append(msg)
         say("mves", msg)

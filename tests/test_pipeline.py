@@ -66,6 +66,7 @@ def test_mves_time_limit_is_a_warning_and_the_rig_stays_exact_on_the_flat():
     assert full["stages"]["mves"]["complete"] and not full["warnings"]
     assert not cut["stages"]["mves"]["complete"]
     assert any("mves: time limit" in w and "enlarged" in w for w in cut["warnings"])
+    assert len(cut["warnings"]) == 1  # not also the capped round's iteration limit
     # an enclosing simplex, however large, gives exact barycentric weights: the flat's error
     assert cut["e_rms"] == pytest.approx(cut["flat_lower_bound_e_rms"], rel=1e-6, abs=1e-9)
     assert cut["stages"]["mves"]["log_volume"] > full["stages"]["mves"]["log_volume"]
