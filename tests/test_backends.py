@@ -327,5 +327,6 @@ def test_alternating_warm_up_on_a_subsample_then_every_vertex():
     small = solve(problem, "alternating", {**base, "warmup_fraction": 0.5,
                                            "warmup_min_vertices": n})
     assert "warm-up" not in small.message
+    assert small.iterations == 30 + 100  # the warm-up's work (200 sweeps x 0.5) in full sweeps
     with pytest.raises(SolverError, match=r"warmup_fraction must be in \[0, 1\]"):
         solve(problem, "alternating", {"warmup_fraction": 1.5})

@@ -86,7 +86,9 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     ``max_time`` (seconds, both phases), ``extrapolate``,
     ``warmup_fraction`` (0 = no warm-up; else the fraction of the vertices
     the first ``warmup_iter`` sweeps use, skipped when that is fewer than
-    ``warmup_min_vertices``), ``seed`` (of the subsample).
+    ``warmup_min_vertices``: then the full phase gets the warm-up's work
+    instead, ``warmup_iter * warmup_fraction`` more sweeps), ``seed`` (of
+    the subsample).
     ``callback(iteration, energy)`` is called after every sweep (warm-up
     sweeps report the subsample's energy scaled by ``N / n_sub``).
     """
@@ -122,6 +124,9 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
         if Ew < E0:
             W = Ws
             hist.append((time.perf_counter() - t0, Ew))
+    elif 0 < frac < 1:
+        # too few vertices to subsample: the warm-up's work in full sweeps instead
+        max_iter += int(round(int(opts["warmup_iter"]) * frac))
     W, E, status, message, it, h = _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap,
                                            callback, it0=warm_it)
     hist += [(t - t0, e) for t, e in h]
