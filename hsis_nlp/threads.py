@@ -2,10 +2,12 @@
 
 The products in this package are small and many, and the machines it was
 measured on have two shared cores: there, one BLAS thread ran the flat
-stage 5x faster than OpenBLAS's default, and IPOPT (whose MUMPS calls the
-OpenBLAS bundled with CasADi, built with OpenMP) 1.5-1.7x faster on the
-MVES problems. threadpoolctl sees numpy's OpenBLAS but not CasADi's (its
-file name has another prefix), so that one is set through its own
+stage 5x faster than OpenBLAS's default. IPOPT's MUMPS calls the OpenBLAS
+bundled with CasADi, whose second thread spun on the other core: on an MVES
+solve at H=20, 1.45 s of system time in 1.6 s, 0.30 s with one thread (the
+same wall time on an idle machine, less CPU taken from others on a busy
+one). threadpoolctl sees numpy's OpenBLAS but not CasADi's (its file name
+has another prefix), so that one is set through its own
 ``openblas_set_num_threads``.
 """
 

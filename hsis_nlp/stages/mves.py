@@ -216,8 +216,9 @@ def initial_simplex(z, margin=0.05):
 
     which sums to one and vanishes on facet ``h``; every point is inside
     when ``r >= max_{i,h} n_h^T (z_i - c)``. On whitened points this is a
-    far better start for the MVES than an axis-aligned corner simplex
-    (measured on cat-poses H=10: 51 -> ... IPOPT iterations in the first round).
+    better start for the MVES than an axis-aligned corner simplex (measured
+    on the cat-poses H=10 points: 51 -> 46 IPOPT iterations in the first
+    round with IPOPT's defaults, 24 with the pipeline's ``mu_init`` 1e-2).
 
     Parameters
     ----------
@@ -300,7 +301,8 @@ def mves_problem(z, A0=None, b0=None, facets=None):
         stage ``"mves"``; x = ``vec(At)`` (column-major, H x H) with
         ``At = [[A, b], [-1^T A, 1 - 1^T b]]``, so that ``w_i = At [z_i; 1]``
         and ``det At = det A``; constraints: ``w_i >= 0`` (N H rows,
-        point-major; only the ``facets`` rows when given) and ``1^T At = e_H^T`` (H equalities, weights sum to
+        point-major; only the ``facets`` rows when given) and
+        ``1^T At = e_H^T`` (H equalities, weights sum to
         one). Metrics give the log volume factor and the most negative weight.
     """
     z = np.asarray(z, dtype=float)
@@ -439,8 +441,7 @@ def _extreme_points(z, n_dirs, rng):
 
 def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
                       max_rounds=30, add_per_facet=None, near=0.5, whole_points=False,
-                      max_time=None,
-                      seed=0, progress=None):
+                      max_time=None, seed=0, progress=None):
     """Minimum-volume simplex enclosing ``z``, by a growing working set of constraints.
 
     The working set holds (point, facet) pairs: the constraint
@@ -455,9 +456,10 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
     the last simplex enlarged about its centroid until the new pairs hold
     strictly (an interior start for IPOPT).
 
-    Measured (IPOPT, one thread, quiet 2-core machine): cat-poses H=10, 7 rounds
-    in 1.3-2 s, H=20, 13 rounds in 110 s with another job running (the
-    earlier whole-point working set: 4 s and ~180 s).
+    Measured with the pipeline's IPOPT options (growing rounds capped at 30
+    iterations): cat-poses H=10 in 8-10 rounds, 3-5 s; H=20 in 16 rounds,
+    66 s (the earlier whole-point working set with uncapped rounds: 4 s and
+    ~180 s on the same points).
 
     Parameters
     ----------
