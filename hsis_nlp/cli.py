@@ -174,12 +174,15 @@ def _skin_options(parser):
     parser.add_argument("--outlier-fraction", type=float, default=0.0,
                         help="robust MVES: fraction of flat points discarded before enclosing "
                         "(for noisy captures; default 0 = hard constraints)")
-    parser.add_argument("--mves-time-limit", type=float, default=180.0, metavar="SECONDS",
+    # defaults None: skin()'s own defaults apply (kept out of here so that
+    # `hsis --help` does not import the numerical stack)
+    parser.add_argument("--mves-time-limit", type=float, default=None, metavar="SECONDS",
                         help="seconds after which the MVES grows its working set no more and "
-                        "encloses the remaining points by enlarging the simplex (default 180)")
-    parser.add_argument("--refine-tol", type=float, default=1e-3,
+                        "encloses the remaining points by enlarging the simplex (default: "
+                        "hsis_nlp.pipeline.MVES_TIME_LIMIT, 180)")
+    parser.add_argument("--refine-tol", type=float, default=None,
                         help="Stage 5 stops when one iteration lowers the error by less than "
-                        "this fraction (default 1e-3)")
+                        "this fraction (default: hsis_nlp.pipeline.REFINE_TOL, 1e-3)")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
 
@@ -248,8 +251,8 @@ def _run_skin(rest, faces, poses, args, out_dir, pose_sources=None):
         flat_solver=args.flat_solver, flat_options=_key_values(args.flat_option, "--flat-option"),
         outlier_fraction=args.outlier_fraction, seed=args.seed,
         progress=_progress(args.quiet), problems_out=problems,
-        mves_time_limit=getattr(args, "mves_time_limit", 180.0),
-        refine_tol=getattr(args, "refine_tol", 1e-3),
+        **{k: v for k, v in (("mves_time_limit", args.mves_time_limit),
+                             ("refine_tol", args.refine_tol)) if v is not None},
     )
     report["inputs"] = pose_sources or {}
     out_dir = Path(out_dir)

@@ -49,6 +49,11 @@ MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
              "mu_init": 1e-4, "mu_strategy": "monotone"}
 
 
+#: defaults of skin() that the command line shows too
+REFINE_TOL = 1e-3
+MVES_TIME_LIMIT = 180.0
+
+
 def normalisation(rest):
     """Centre and scale of the normalised coordinates.
 
@@ -132,9 +137,9 @@ def _transforms(X, P):
 
 
 def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
-         flat_options=None, mves_options=None, outlier_fraction=0.0, refine_tol=1e-3,
+         flat_options=None, mves_options=None, outlier_fraction=0.0, refine_tol=REFINE_TOL,
          refine_max_iter=50, seed=0, progress=None, problems_out=None, blas_threads=1,
-         mves_time_limit=180.0):
+         mves_time_limit=MVES_TIME_LIMIT):
     """Inverse LBS: recover a rig with ``handles`` affine handles from an animation.
 
     Parameters
