@@ -12,6 +12,9 @@ With handle matrix ``W`` (12P, H) viewed as a tensor ``Wt[r, c, h] = W[4r + c, h
 rows) and linear in each ``c_i`` for fixed ``W``.
 """
 
+import functools
+from typing import NamedTuple
+
 import numpy as np
 
 
@@ -36,41 +39,87 @@ def vertex_matrices(W, vb):
     return (vb @ Wc).reshape(-1, R, H)
 
 
-def _gram_terms(W, vb, Y):
-    r"""Per-vertex ``M_i^T M_i``, ``M_i^T r_i`` and ``||r_i||^2`` without forming ``V_i W``.
+# pairs (c, d), c <= d, of the homogeneous coordinates: the 10 distinct entries of vbar vbar^T
+_PAIR_C = np.array([c for c in range(4) for d in range(c, 4)])
+_PAIR_D = np.array([d for c in range(4) for d in range(c, 4)])
 
-    With ``W = [p, B]`` split over the homogeneous column ``c`` into slices
-    ``p_c`` (3P,) and ``B_c`` (3P, H-1), ``M_i = sum_c vbar_ic B_c`` and
-    ``r_i = sum_c vbar_ic p_c - y_i``, so
 
-    .. math:: M_i^T M_i = \sum_{c,d} \bar v_{ic} \bar v_{id} B_c^T B_d, \quad
-              M_i^T r_i = \sum_{c,d} \bar v_{ic} \bar v_{id} B_c^T p_d
-                        - \sum_c \bar v_{ic} B_c^T y_i,
+class FlatConstants(NamedTuple):
+    """The parts of :func:`flat_coordinates` that do not depend on the flat.
 
-    a few small matrix products instead of N (3P x H) matrices.
+    Build with :func:`flat_constants`; pass to :func:`flat_coordinates` when
+    it is called many times on the same vertices (as the ALS sweeps do).
+
+    Attributes
+    ----------
+    vbT : (4, N) float array
+        ``vb`` transposed (contiguous).
+    vvT : (10, N) float array
+        ``vbar_ic vbar_id`` for the pairs ``c <= d`` (``_PAIR_C``, ``_PAIR_D``).
+    yy : (N,) float array
+        ``||y_i||^2``.
     """
-    N = vb.shape[0]
-    H = W.shape[1]
-    k = H - 1
-    Wt = W.reshape(-1, 4, H)  # (3P, 4, H)
-    Pc = Wt[:, :, 0]  # (3P, 4): column c is p_c
-    Bc = Wt[:, :, 1:]  # (3P, 4, k)
-    vv = (vb[:, :, None] * vb[:, None, :]).reshape(N, 16)
-    BB = np.einsum("rch,rdk->cdhk", Bc, Bc).reshape(16, k * k)
-    BP = np.einsum("rch,rd->cdh", Bc, Pc).reshape(16, k)
-    PP = (Pc.T @ Pc).reshape(16)
-    MtM = (vv @ BB).reshape(N, k, k)
-    YB = (Y @ Bc.reshape(-1, 4 * k)).reshape(N, 4, k)  # y_i^T B_c
-    Mtr = vv @ BP - np.einsum("nc,nch->nh", vb, YB)
-    rr = vv @ PP - 2 * np.einsum("nc,nc->n", vb, Y @ Pc) + (Y ** 2).sum(axis=1)
-    return MtM, Mtr, rr
+
+    vbT: np.ndarray
+    vvT: np.ndarray
+    yy: np.ndarray
 
 
-def flat_coordinates(W, vb, Y, ridge=1e-12):
-    r"""Closest point of each vertex flat on the flat ``{p + B z}``, ``W = [p, B]``.
+def flat_constants(vb, Y):
+    """Per-vertex constants of the closest-flat kernels.
 
-    .. math:: z_i = -(M_i^T M_i)^{-1} M_i^T (V_i p - y_i), \quad M_i = V_i B,
-    .. math:: e_i = \| V_i (p + B z_i) - y_i \|^2 = \|r_i\|^2 + z_i^T M_i^T r_i
+    Parameters
+    ----------
+    vb : (N, 4) float array
+        Homogeneous rest positions.
+    Y : (N, 3P) float array
+
+    Returns
+    -------
+    FlatConstants
+    """
+    vbT = np.ascontiguousarray(vb.T, dtype=float)
+    return FlatConstants(vbT, vbT[_PAIR_C] * vbT[_PAIR_D], np.einsum("nr,nr->n", Y, Y))
+
+
+@functools.lru_cache(maxsize=None)
+def _packed_layout(n):
+    """Column-packed lower triangle of an n x n matrix.
+
+    Column ``j`` (rows ``j..n-1``) is stored in entries ``off[j]:off[j+1]``.
+
+    Returns
+    -------
+    off : (n+1,) int array
+    rows, cols : (n(n+1)/2,) int arrays
+        Row and column of each packed entry.
+    """
+    off = np.zeros(n + 1, dtype=np.intp)
+    off[1:] = np.cumsum(np.arange(n, 0, -1))
+    cols = np.repeat(np.arange(n), np.arange(n, 0, -1))
+    rows = np.arange(off[n]) - off[cols] + cols
+    for a in (off, rows, cols):
+        a.flags.writeable = False
+    return off, rows, cols
+
+
+def _augmented_gram(W, vb, Y, constants=None):
+    r"""Column-packed augmented Gram matrices ``[[M_i^T M_i, M_i^T r_i], [r_i^T M_i, ||r_i||^2]]``.
+
+    With ``W = [p, B]`` split over the homogeneous column ``c`` into ``p_c``
+    (3P,) and ``B_c`` (3P, H-1), ``M_i = sum_c vbar_ic B_c`` and ``r_i =
+    sum_c vbar_ic p_c - y_i``. The (H x H) matrix of vertex ``i`` is that of
+    ``[M_i, r_i]`` (unknowns first, the point last):
+
+    .. math:: [M_i, r_i]^T [M_i, r_i] = \sum_{c \le d} \bar v_{ic} \bar v_{id} \, S_{cd}
+              - \mathrm{sym}\Big(\sum_c \bar v_{ic} [B_c, p_c]^T y_i \, e_H^T\Big)
+              + \|y_i\|^2 e_H e_H^T,
+
+    with ``S_cc = [B_c, p_c]^T [B_c, p_c]``, ``S_cd = [B_c, p_c]^T [B_d, p_d]``
+    plus its transpose for ``c < d`` and ``sym(X) = X + X^T``: one product of
+    a (H(H+1)/2, 10) coefficient matrix with the (10, N) distinct entries of
+    ``vbar vbar^T`` for the quadratic part and one (4H, 3P) x (3P, N)
+    product for the linear part, instead of N (3P x H) matrices.
 
     Parameters
     ----------
@@ -78,6 +127,221 @@ def flat_coordinates(W, vb, Y, ridge=1e-12):
         ``[p, B]``.
     vb : (N, 4) float array
     Y : (N, 3P) float array
+    constants : FlatConstants, optional
+        :func:`flat_constants` of ``vb``, ``Y`` (computed when omitted).
+
+    Returns
+    -------
+    (H(H+1)/2 + 1, N) float array
+        Column-packed lower triangles (:func:`_packed_layout` of ``H``), then a
+        last row holding ``trace(M_i^T M_i)``.
+    """
+    if constants is None:
+        constants = flat_constants(vb, Y)
+    vbT, vvT, yy = constants
+    N = vbT.shape[1]
+    H = W.shape[1]
+    k = H - 1
+    off, rows, cols = _packed_layout(H)
+    T = off[H]
+    # columns reordered to [B, p]: F[r, c*H + h]
+    Wt = W.reshape(-1, 4, H)
+    F = np.concatenate((Wt[:, :, 1:], Wt[:, :, :1]), axis=2).reshape(-1, 4 * H)
+    Q = (F.T @ F).reshape(4, H, 4, H)  # Q[c, h, d, g] = [B_c, p_c]^T [B_d, p_d]
+    coef = np.empty((T + 1, 10))
+    coef[:T] = (Q + Q.transpose(2, 1, 0, 3))[_PAIR_C, rows[:, None], _PAIR_D, cols[:, None]]
+    coef[:T, _PAIR_C == _PAIR_D] *= 0.5
+    coef[T] = coef[off[:k]].sum(axis=0)  # trace of the M^T M block
+    Ap = coef @ vvT
+    X = F.T @ Y.T  # (4H, N): [B_c, p_c]^T y_i
+    lin = X[:H] * vbT[0]
+    for c in range(1, 4):
+        lin += X[c * H:(c + 1) * H] * vbT[c]
+    lin[k] *= 2.0
+    Ap[off[1:] - 1] -= lin  # the last row of each column: (H-1, j)
+    Ap[T - 1] += yy
+    return Ap
+
+
+def _packed_schur_solve(Ap, n, delta):
+    r"""In-place batched Cholesky elimination of the first ``n-1`` pivots of packed SPD matrices.
+
+    Each column of ``Ap`` holds the column-packed lower triangle of
+    ``[[A, b], [b^T, c]]`` (``A`` (n-1) x (n-1)); ``A + delta I`` is
+    factored as ``L L^T`` with one vector operation over the batch per
+    matrix column pair, then
+
+    .. math:: x = -(A + \delta I)^{-1} b, \qquad s = c - b^T (A + \delta I)^{-1} b
+
+    (``s`` is the Schur complement left in the last entry). In exact
+    arithmetic every pivot of ``A + delta I`` is at least ``delta`` when ``A``
+    is positive semi-definite; pivots below ``delta / 2`` (round-off of a
+    singular ``A``) are raised to ``delta / 2``, so the factorisation never
+    fails.
+
+    Parameters
+    ----------
+    Ap : (n(n+1)/2, N) float array
+        Packed matrices (:func:`_packed_layout` of ``n``); overwritten with
+        the factor.
+    n : int
+        Size of the augmented matrices (>= 1).
+    delta : (N,) float array
+        Positive ridge added to the diagonal of each ``A``.
+
+    Returns
+    -------
+    ones_x_one : (n+1, N) float array
+        Ones in rows 0 and ``n``, ``x`` in rows ``1..n-1`` (so that rows
+        ``0..n-1`` are the coefficients ``[1, z]`` of a flat and rows
+        ``1..n`` serve the back substitution).
+    s : (N,) float array
+        View of the Schur complements in ``Ap``.
+    """
+    off = _packed_layout(n)[0]
+    N = Ap.shape[1]
+    floor = 0.5 * delta
+    tmp = np.empty((max(n - 1, 1), N))
+    for j in range(n - 1):
+        col = Ap[off[j]:off[j + 1]]
+        d = col[0]
+        d += delta
+        np.maximum(d, floor, out=d)
+        np.sqrt(d, out=d)
+        col[1:] *= 1.0 / d
+        for m in range(j + 1, n):  # trailing update, one packed column at a time
+            t = np.multiply(col[m - j], col[m - j:], out=tmp[:n - m])
+            np.subtract(Ap[off[m]:off[m + 1]], t, out=Ap[off[m]:off[m + 1]])
+    # L^T x = -w, w = L^{-1} b being the last row of the factor: with xs[n-1] = 1,
+    # x_j = -(L[j+1:, j] . xs[j+1:]) / L[j, j]
+    ones_x_one = np.empty((n + 1, N))
+    ones_x_one[0] = ones_x_one[n] = 1.0
+    xs = ones_x_one[1:]
+    for j in range(n - 2, -1, -1):
+        col = Ap[off[j]:off[j + 1]]
+        np.einsum("in,in->n", col[1:], xs[j + 1:], out=xs[j])
+        np.divide(xs[j], col[0], out=xs[j])
+        np.negative(xs[j], out=xs[j])
+    return ones_x_one, Ap[off[n] - 1]
+
+
+def spd_solve(A, b, ridge=0.0):
+    """Batched solve of symmetric positive (semi-)definite systems by Cholesky.
+
+    ``x_i = (A_i + (ridge trace(A_i) + 1e-300) I)^{-1} b_i`` by
+    :func:`_packed_schur_solve`, only the lower triangles of the ``A_i``
+    being read. The flat kernels build the packed matrices directly; this
+    dense entry point (packing costs as much as the solve) is for other
+    callers and tests.
+
+    Parameters
+    ----------
+    A : (N, k, k) float array
+    b : (N, k) float array
+    ridge : float
+
+    Returns
+    -------
+    (N, k) float array
+    """
+    N, k = b.shape
+    off, rows, cols = _packed_layout(k + 1)
+    Ap = np.zeros((off[k + 1], N))
+    inner = rows < k
+    Ap[inner] = A[:, rows[inner], cols[inner]].T
+    Ap[off[1:k + 1] - 1] = -b.T
+    delta = ridge * np.trace(A, axis1=1, axis2=2) + 1e-300
+    return _packed_schur_solve(Ap, k + 1, delta)[0][1:k + 1].T.copy()
+
+
+def _gram_terms(W, vb, Y, constants=None):
+    r"""Per-vertex ``M_i^T M_i`` (N, H-1, H-1), ``M_i^T r_i`` (N, H-1) and ``||r_i||^2`` (N,).
+
+    Dense form of :func:`_augmented_gram` (the notation is there), without
+    forming ``V_i W``; for inspection and tests, the kernels use the
+    packed form.
+    """
+    H = W.shape[1]
+    off, rows, cols = _packed_layout(H)
+    Ap = _augmented_gram(W, vb, Y, constants)[:off[H]]
+    G = np.empty((vb.shape[0], H, H))
+    G[:, rows, cols] = Ap.T
+    G[:, cols, rows] = Ap.T
+    return G[:, :-1, :-1], G[:, -1, :-1], G[:, -1, -1].copy()
+
+
+def orthonormal_gauge(W):
+    r"""The same flat with an orthonormal basis: ``[p', Q]`` with ``B = Q R``, ``p' = p - Q c``.
+
+    ``p + B z = p' + Q z'`` for ``z' = R z + c``, ``c = Q^T p``. The Gram
+    matrices of the flat kernels square the conditioning of ``B``, and their
+    energies (a Schur complement) lose about ``cond(B)^2`` in relative
+    precision: measured on cat-poses H=10, a flat given in the Grassmann
+    chart's gauge (``cond(B)`` 391) evaluated to E_RMS 18.78 where the same
+    flat in an orthonormal gauge has 2.87.
+
+    Parameters
+    ----------
+    W : (12P, H) float array
+        ``[p, B]``.
+
+    Returns
+    -------
+    Wq : (12P, H) float array
+        ``[p', Q]``.
+    R : (H-1, H-1) float array
+        Upper triangular.
+    c : (H-1,) float array
+    """
+    Q, R = np.linalg.qr(W[:, 1:])
+    c = Q.T @ W[:, 0]
+    return np.column_stack([W[:, 0] - Q @ c, Q]), R, c
+
+
+def _flat_solve(W, vb, Y, ridge=1e-12, constants=None):
+    """:func:`flat_coordinates` as rows ``[1, z, 1]`` (H+1, N) and the energies (N,).
+
+    Solved in the orthonormal gauge of :func:`orthonormal_gauge` (then ``z =
+    R^{-1} (z' - c)``), so that the result does not depend on how well the
+    caller's basis is conditioned; a rank-deficient ``B`` is used as given.
+    """
+    H = W.shape[1]
+    Wq, R, c = orthonormal_gauge(W)
+    d = np.abs(np.diag(R))
+    gauge = H > 1 and d.min() > 1e-12 * max(d.max(), 1e-300)
+    Ap = _augmented_gram(Wq if gauge else W, vb, Y, constants)
+    delta = ridge * Ap[-1] + 1e-300
+    ones_z_one, energy = _packed_schur_solve(Ap[:-1], H, delta)
+    if gauge:
+        zq = ones_z_one[1:H]
+        zq -= c[:, None]
+        # (numpy's solve: scipy's solve_triangular costs 0.2 ms of call overhead, measured
+        # 0.23 s over the 1200 calls of a cat-poses flat stage)
+        ones_z_one[1:H] = np.linalg.solve(R, zq)
+    return ones_z_one, np.maximum(energy, 0.0)
+
+
+def flat_coordinates(W, vb, Y, ridge=1e-12, constants=None):
+    r"""Closest point of each vertex flat on the flat ``{p + B z}``, ``W = [p, B]``.
+
+    .. math:: z_i = -(M_i^T M_i + \delta_i I)^{-1} M_i^T (V_i p - y_i), \quad M_i = V_i B,
+    .. math:: e_i = \| V_i (p + B z_i) - y_i \|^2 = \|r_i\|^2 + z_i^T M_i^T r_i
+
+    with ``delta_i = ridge trace(M_i^T M_i) + 1e-300``, by a batched Cholesky
+    elimination of the augmented Gram matrices of ``[M_i, r_i]``
+    (:func:`_augmented_gram`), ``e_i`` being its Schur complement.
+
+    Parameters
+    ----------
+    W : (12P, H) float array
+        ``[p, B]``.
+    vb : (N, 4) float array
+    Y : (N, 3P) float array
+    ridge : float
+        Relative ridge on each ``M_i^T M_i``.
+    constants : FlatConstants, optional
+        :func:`flat_constants` of ``vb``, ``Y``, when calling this often on
+        the same vertices.
 
     Returns
     -------
@@ -86,12 +350,19 @@ def flat_coordinates(W, vb, Y, ridge=1e-12):
         ``e_i`` (from Gram matrices: accurate to about 1e-15 of ``||y_i||^2``;
         use :func:`reconstruct` for exact residuals).
     """
-    MtM, Mtr, rr = _gram_terms(W, vb, Y)
-    k = MtM.shape[1]
-    tr = np.trace(MtM, axis1=1, axis2=2)[:, None, None]
-    z = -np.linalg.solve(MtM + (ridge * tr + 1e-300) * np.eye(k), Mtr[..., None])[..., 0]
-    energy = np.maximum(rr + np.einsum("nh,nh->n", z, Mtr), 0.0)
-    return z, energy
+    H = W.shape[1]
+    ones_z_one, energy = _flat_solve(W, vb, Y, ridge, constants)
+    return np.ascontiguousarray(ones_z_one[1:H].T), energy
+
+
+def _handles_from_rows(CT, vbT, Y, ridge=1e-12):
+    """:func:`handles_given_coefficients` from ``C^T`` (H, N) and ``vb^T`` (4, N)."""
+    H, N = CT.shape
+    KT = (vbT[:, None, :] * CT[None]).reshape(4 * H, N)
+    S = KT @ KT.T
+    S.flat[::4 * H + 1] += ridge * np.trace(S) / (4 * H)
+    Gt = np.linalg.solve(S, KT @ Y)  # (4H, 3P)
+    return np.ascontiguousarray(Gt.T).reshape(-1, H)
 
 
 def handles_given_coefficients(C, vb, Y, ridge=1e-12):
@@ -112,12 +383,8 @@ def handles_given_coefficients(C, vb, Y, ridge=1e-12):
     -------
     (12P, H) float array
     """
-    N, H = C.shape
-    K = (vb[:, :, None] * C[:, None, :]).reshape(N, 4 * H)
-    S = K.T @ K
-    S[np.diag_indices_from(S)] += ridge * np.trace(S) / (4 * H)
-    Gt = np.linalg.solve(S, K.T @ Y)  # (4H, 3P)
-    return np.ascontiguousarray(Gt.T).reshape(-1, H)
+    return _handles_from_rows(np.ascontiguousarray(C.T, dtype=float),
+                              np.ascontiguousarray(vb.T, dtype=float), Y, ridge)
 
 
 def reconstruct(W, C, vb):
@@ -132,6 +399,9 @@ def reconstruct(W, C, vb):
     return (vertex_matrices(W, vb) @ C[..., None])[..., 0]
 
 
-def flat_energy(W, vb, Y):
-    """``E(p, B) = sum_i min_z ||V_i (p + B z) - y_i||^2`` (float)."""
-    return float(flat_coordinates(W, vb, Y)[1].sum())
+def flat_energy(W, vb, Y, constants=None, ridge=1e-12):
+    """``E(p, B) = sum_i min_z ||V_i (p + B z) - y_i||^2`` (float).
+
+    ``constants`` and ``ridge`` as in :func:`flat_coordinates`.
+    """
+    return float(_flat_solve(W, vb, Y, ridge, constants)[1].sum())

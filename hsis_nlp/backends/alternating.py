@@ -13,15 +13,19 @@ subsample of the vertices (a quarter by default; the flat has
 ``12 P H`` unknowns and each vertex gives ``3P`` equations, so a few
 thousand vertices pin it well), then the sweeps go on with every vertex
 from where the subsample left off. Measured on cat-poses H=10 (7207
-vertices): 200 sweeps on a quarter then 25 on all reach flat E_RMS 2.853
-in 2.0 s; 200 sweeps on all reach 2.830 in 5.9 s, 100 reach 2.959 in 3.0 s.
+vertices, one thread, the pipeline's start): 200 sweeps on a quarter then
+40 on all reach flat E_RMS 2.899 in 0.9 s; 200 sweeps on all reach 2.830
+in 2.1 s, 100 reach 2.958 in 0.7 s. One full sweep costs about 7 ms: the
+half-steps work on the coefficients as rows (H, N) and on packed Gram
+matrices (:func:`~hsis_nlp.bilinear._augmented_gram`), with the
+per-vertex constants computed once per vertex set.
 """
 
 import time
 
 import numpy as np
 
-from ..bilinear import flat_coordinates, flat_energy, handles_given_coefficients
+from ..bilinear import _flat_solve, _handles_from_rows, flat_constants, flat_energy
 from ..errors import SolverError
 from ..result import Result, Status
 
@@ -36,29 +40,36 @@ def _flag(v):
     return bool(v)
 
 
-def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=0, scale=1.0):
-    """ALS sweeps from ``W`` on the vertices ``vb``, ``Y``; returns the best point and why it stopped."""
-    N = vb.shape[0]
-    z, e = flat_coordinates(W, vb, Y)
+def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=0, scale=1.0,
+            constants=None):
+    """ALS sweeps from ``W`` on the vertices ``vb``, ``Y``; the best point and why it stopped.
+
+    ``constants`` is :func:`~hsis_nlp.bilinear.flat_constants` of ``vb``, ``Y``
+    (computed when omitted). The coefficients ``[1, z_i]`` stay as rows
+    (H, N), the layout both half-steps use.
+    """
+    H = W.shape[1]
+    cst = flat_constants(vb, Y) if constants is None else constants
+    C, e = _flat_solve(W, vb, Y, constants=cst)  # rows [1, z, 1]: C[:H] = [1, z]^T
     E = float(e.sum())
     hist = []
     alpha, status, message, it = 2.0, Status.ITERATION_LIMIT, "iteration limit", 0
     for it in range(1, max_iter + 1):
-        Wn = handles_given_coefficients(np.column_stack([np.ones(N), z]), vb, Y)
-        zn, en = flat_coordinates(Wn, vb, Y)
+        Wn = _handles_from_rows(C[:H], cst.vbT, Y)
+        Cn, en = _flat_solve(Wn, vb, Y, constants=cst)
         En = float(en.sum())
         if extrap:
             We = W + alpha * (Wn - W)
-            ze, ee = flat_coordinates(We, vb, Y)
+            Ce, ee = _flat_solve(We, vb, Y, constants=cst)
             Ee = float(ee.sum())
             if Ee < En:
-                Wn, zn, En = We, ze, Ee
+                Wn, Cn, En = We, Ce, Ee
                 alpha = min(alpha * 1.5, 50.0)
             else:
                 alpha = max(2.0, alpha / 2)
         dec = (E - En) / max(E, 1e-300)
         if En <= E:
-            W, z, E = Wn, zn, En
+            W, C, E = Wn, Cn, En
         hist.append((time.perf_counter(), E))
         if callback is not None:
             callback(it0 + it, E * scale)
@@ -111,7 +122,8 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     t0 = time.perf_counter()
     deadline = t0 + max_time
     W = to_W(x0)
-    E0 = flat_energy(W, vb, Y)
+    cst = flat_constants(vb, Y)
+    E0 = flat_energy(W, vb, Y, cst)
     hist = [(0.0, E0)]
     n_sub = int(round(frac * N))
     warm_it = 0
@@ -120,7 +132,7 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
         Ws, _, _, _, warm_it, _ = _sweeps(W, vb[idx], Y[idx], int(opts["warmup_iter"]), 0.0,
                                           atol, deadline, extrap, callback, scale=N / n_sub)
         # keep the warm-up only if it helped the whole problem
-        Ew = flat_energy(Ws, vb, Y)
+        Ew = flat_energy(Ws, vb, Y, cst)
         if Ew < E0:
             W = Ws
             hist.append((time.perf_counter() - t0, Ew))
@@ -128,7 +140,7 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
         # too few vertices to subsample: the warm-up's work in full sweeps instead
         max_iter += int(round(int(opts["warmup_iter"]) * frac))
     W, E, status, message, it, h = _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap,
-                                           callback, it0=warm_it)
+                                           callback, it0=warm_it, constants=cst)
     hist += [(t - t0, e) for t, e in h]
     if status is Status.TIME_LIMIT:
         message = f"time limit {max_time:g} s"

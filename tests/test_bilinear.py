@@ -1,0 +1,134 @@
+"""The batched kernels of the bilinear model: packed Gram terms, the batched SPD solve, ALS."""
+
+import numpy as np
+import pytest
+
+from hsis_nlp.backends.alternating import _sweeps
+from hsis_nlp.bilinear import (_gram_terms, _handles_from_rows, flat_constants, flat_coordinates,
+                               flat_energy, handles_given_coefficients, reconstruct, spd_solve,
+                               vertex_matrices)
+
+
+def _spd_batch(rng, n, k, cond=10.0):
+    """(n, k, k) SPD matrices with eigenvalues log-spaced over ``cond``."""
+    Q = np.linalg.qr(rng.standard_normal((n, k, k)))[0]
+    lam = np.logspace(0, -np.log10(cond), k) * rng.uniform(0.5, 2.0, (n, 1))
+    return np.einsum("nij,nj,nkj->nik", Q, lam, Q)
+
+
+def _problem(rng, N=300, P=3, H=4):
+    vb = np.column_stack([rng.standard_normal((N, 3)), np.ones(N)])
+    W = rng.standard_normal((12 * P, H))
+    Y = rng.standard_normal((N, 3 * P))
+    return W, vb, Y
+
+
+def _dense_flat_coordinates(W, vb, Y, ridge=1e-12):
+    """Reference: explicit ``M_i = V_i B``, ``r_i = V_i p - y_i`` and np.linalg.solve."""
+    G = vertex_matrices(W, vb)
+    M, r = G[:, :, 1:], G[:, :, 0] - Y
+    MtM = np.einsum("nrh,nrk->nhk", M, M)
+    Mtr = np.einsum("nrh,nr->nh", M, r)
+    k = MtM.shape[1]
+    tr = np.trace(MtM, axis1=1, axis2=2)[:, None, None]
+    z = -np.linalg.solve(MtM + (ridge * tr + 1e-300) * np.eye(k), Mtr[..., None])[..., 0]
+    return z, (r ** 2).sum(axis=1) + np.einsum("nh,nh->n", z, Mtr)
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 9, 20, 40])
+def test_spd_solve_matches_numpy(k):
+    rng = np.random.default_rng(k)
+    A = _spd_batch(rng, 50, k, cond=100.0)
+    b = rng.standard_normal((50, k))
+    x = spd_solve(A, b)
+    np.testing.assert_allclose(x, np.linalg.solve(A, b[..., None])[..., 0], rtol=1e-11, atol=1e-11)
+    assert x.shape == (50, k) and x.flags.c_contiguous
+
+
+@pytest.mark.parametrize("k", [1, 5, 12, 30])
+def test_spd_solve_ill_conditioned_is_backward_stable(k):
+    rng = np.random.default_rng(100 + k)
+    A = _spd_batch(rng, 40, k, cond=1e12)
+    b = rng.standard_normal((40, k))
+    x = spd_solve(A, b)
+    xr = np.linalg.solve(A, b[..., None])[..., 0]
+    # as small a residual as LU's, and the same solution up to cond * eps
+    res = np.linalg.norm(np.einsum("nij,nj->ni", A, x) - b, axis=1)
+    res_lu = np.linalg.norm(np.einsum("nij,nj->ni", A, xr) - b, axis=1)
+    scale = np.linalg.norm(A, axis=(1, 2)) * np.linalg.norm(x, axis=1)
+    assert (res / scale).max() < 1e-14 and (res / scale).max() < 100 * max((res_lu / scale).max(),
+                                                                         1e-16)
+    np.testing.assert_allclose(x, xr, rtol=1e-2 if k > 1 else 1e-14)
+
+
+def test_spd_solve_ridge_semantics_on_singular_matrices():
+    rng = np.random.default_rng(7)
+    k = 6
+    V = rng.standard_normal((30, k, 3))
+    A = V @ V.transpose(0, 2, 1)  # rank 3
+    A[0] = 0.0  # an all-zero matrix: only the absolute 1e-300 keeps it finite
+    b = np.einsum("nij,nj->ni", A, rng.standard_normal((30, k)))
+    x = spd_solve(A, b, ridge=1e-12)
+    assert np.isfinite(x).all()
+    np.testing.assert_array_equal(x[0], 0.0)
+    tr = np.trace(A, axis1=1, axis2=2)[:, None, None]
+    xr = np.linalg.solve(A[1:] + (1e-12 * tr[1:] + 1e-300) * np.eye(k), b[1:, :, None])[..., 0]
+    # cond ~ 1 / ridge: the solutions agree to about 1e-16 / ridge, and both solve A x = b
+    np.testing.assert_allclose(x[1:], xr, rtol=0, atol=1e-3 * np.abs(xr).max())
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", A, x), b, rtol=0, atol=1e-9)
+
+
+def test_gram_terms_match_explicit_vertex_matrices():
+    rng = np.random.default_rng(1)
+    W, vb, Y = _problem(rng, H=5)
+    G = vertex_matrices(W, vb)
+    M, r = G[:, :, 1:], G[:, :, 0] - Y
+    MtM, Mtr, rr = _gram_terms(W, vb, Y)
+    np.testing.assert_allclose(MtM, np.einsum("nrh,nrk->nhk", M, M), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Mtr, np.einsum("nrh,nr->nh", M, r), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rr, (r ** 2).sum(axis=1), rtol=1e-12)
+
+
+@pytest.mark.parametrize("H", [2, 3, 6, 12])
+def test_flat_coordinates_match_the_dense_solve(H):
+    rng = np.random.default_rng(H)
+    W, vb, Y = _problem(rng, P=max(3, H // 2 + 1), H=H)
+    z, e = flat_coordinates(W, vb, Y)
+    zr, er = _dense_flat_coordinates(W, vb, Y)
+    np.testing.assert_allclose(z, zr, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(e, er, rtol=1e-9, atol=1e-10)
+    rec = reconstruct(W, np.column_stack([np.ones(len(z)), z]), vb)
+    np.testing.assert_allclose(e, ((rec - Y) ** 2).sum(axis=1), rtol=1e-9, atol=1e-10)
+    # the per-problem constants give the same numbers
+    cst = flat_constants(vb, Y)
+    z2, e2 = flat_coordinates(W, vb, Y, constants=cst)
+    np.testing.assert_array_equal(z2, z)
+    np.testing.assert_array_equal(e2, e)
+    assert flat_energy(W, vb, Y, cst) == pytest.approx(e.sum(), rel=1e-14)
+
+
+def test_handles_from_rows_is_handles_given_coefficients():
+    rng = np.random.default_rng(2)
+    W, vb, Y = _problem(rng, H=4)
+    C = rng.standard_normal((len(vb), 4))
+    X = handles_given_coefficients(C, vb, Y)
+    np.testing.assert_allclose(X, _handles_from_rows(np.ascontiguousarray(C.T),
+                                                     np.ascontiguousarray(vb.T), Y),
+                               rtol=1e-13, atol=1e-13)
+    # least squares: the residual is orthogonal to every change of W
+    K = (vb[:, :, None] * C[:, None, :]).reshape(len(vb), -1)
+    Gt = np.linalg.lstsq(K, Y, rcond=None)[0]
+    np.testing.assert_allclose(X, np.ascontiguousarray(Gt.T).reshape(-1, 4), rtol=1e-8, atol=1e-9)
+
+
+def test_sweeps_decrease_the_flat_energy_monotonically():
+    rng = np.random.default_rng(3)
+    Wtrue, vb, Y = _problem(rng, N=400, P=4, H=3)
+    C = np.column_stack([np.ones(400), rng.standard_normal((400, 2))])
+    Y = reconstruct(Wtrue, C, vb) + 1e-3 * rng.standard_normal(Y.shape)
+    W0 = Wtrue + 0.1 * rng.standard_normal(Wtrue.shape)
+    W, E, status, message, it, hist = _sweeps(W0, vb, Y, 30, 0.0, 0.0, np.inf, True)
+    Es = [h[1] for h in hist]
+    assert all(b <= a for a, b in zip(Es, Es[1:]))
+    assert E == pytest.approx(flat_energy(W, vb, Y), rel=1e-12)
+    assert E < flat_energy(W0, vb, Y)
