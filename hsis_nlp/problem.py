@@ -62,6 +62,9 @@ class Problem:
     hess_lag : casadi.Function, optional
         Exact Hessian of the Lagrangian, ``(x, p, lam_f, lam_g) -> upper
         triangle``, for stages where CasADi's own would be slow to build.
+    numeric_f : callable, optional
+        ``x -> f(x)`` in numpy, the same objective as ``f`` (see
+        :meth:`evaluate`).
     """
 
     stage: str
@@ -81,6 +84,7 @@ class Problem:
     metrics: object = None
     name: str = ""
     hess_lag: object = None
+    numeric_f: object = None
 
     def __post_init__(self):
         sym = type(self.x)
@@ -150,7 +154,21 @@ class Problem:
         return x
 
     def evaluate(self, x):
-        """Objective ``f(x; p)`` computed by the Problem (float; NaN stays NaN)."""
+        """Objective ``f(x; p)`` computed by the Problem (float; NaN stays NaN).
+
+        A stage may set ``numeric_f`` (``x -> float``), a numpy evaluation of
+        the same objective (tested against the symbolic one): the closest
+        flat's mapped SX objective costs 0.1 s per call on cat-poses, its
+        numpy twin 3 ms.
+        """
+        x = self._check_x(x)
+        if self.numeric_f is not None:
+            return float(self.numeric_f(x))
+        f, _ = self._fg(x, self.p_value)
+        return float(f)
+
+    def evaluate_symbolic(self, x):
+        """Objective ``f(x; p)`` from the CasADi expression itself (float)."""
         f, _ = self._fg(self._check_x(x), self.p_value)
         return float(f)
 
@@ -162,7 +180,7 @@ class Problem:
     def constraint_violation(self, x):
         """Max-norm of the violation of bounds and constraints at ``x`` (0 when feasible)."""
         x = self._check_x(x)
-        g = self.constraints(x)
+        g = self.constraints(x) if self.m else np.zeros(0)
         v = 0.0
         if self.n:
             v = max(v, float(np.max(np.maximum(self.lbx - x, 0.0), initial=0.0)))

@@ -222,3 +222,36 @@ def test_mves_time_limit_still_encloses_every_point():
     assert len(res.results) == 1
     assert res.weights.min() >= 0.0
     np.testing.assert_allclose(res.weights.sum(axis=1), 1.0, atol=1e-12)
+
+
+def test_flat_numeric_objective_is_the_symbolic_one(anim):
+    W0 = pca_flat(per_vertex_transforms(anim.rest, anim.poses, one_ring(anim.faces, len(anim.rest)),
+                                        faces=anim.faces).x, 4)
+    prob = closest_flat_problem(anim.rest, anim.poses, 4, W0)
+    rng = np.random.default_rng(1)
+    for x in (prob.x0, prob.x0 + 0.05 * rng.standard_normal(prob.n)):
+        assert prob.numeric_f is not None
+        assert prob.evaluate(x) == pytest.approx(prob.evaluate_symbolic(x), rel=1e-9)
+    assert prob.constraint_violation(prob.x0) == 0.0
+
+
+def test_flat_kernels_do_not_depend_on_the_gauge(anim):
+    # the same flat in a badly conditioned basis: B -> B T, p -> p + B c
+    from hsis_nlp.bilinear import flat_energy, orthonormal_gauge
+
+    vb, Y = homogeneous(anim.rest), stacked_positions(anim.poses)
+    W = pca_flat(per_vertex_transforms(anim.rest, anim.poses, one_ring(anim.faces, len(anim.rest)),
+                                       faces=anim.faces).x, 4)
+    rng = np.random.default_rng(2)
+    U, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    T = U @ np.diag([1.0, 1e-3, 1e3]) @ U.T  # condition number 1e6
+    Wb = np.column_stack([W[:, 0] + W[:, 1:] @ rng.standard_normal(3), W[:, 1:] @ T])
+    assert flat_energy(Wb, vb, Y) == pytest.approx(flat_energy(W, vb, Y), rel=1e-9)
+    z, _ = flat_coordinates(Wb, vb, Y)
+    rec = reconstruct(Wb, np.column_stack([np.ones(len(z)), z]), vb)
+    z0, _ = flat_coordinates(W, vb, Y)
+    rec0 = reconstruct(W, np.column_stack([np.ones(len(z0)), z0]), vb)
+    np.testing.assert_allclose(rec, rec0, atol=1e-8 * np.abs(rec0).max())
+    Wq, R, c = orthonormal_gauge(Wb)
+    np.testing.assert_allclose(Wq[:, 1:].T @ Wq[:, 1:], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(Wq[:, 1:].T @ Wq[:, 0], 0.0, atol=1e-12)

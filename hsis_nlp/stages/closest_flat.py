@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from ..bilinear import flat_coordinates, reconstruct
+from ..bilinear import flat_coordinates, orthonormal_gauge, reconstruct
 from ..errors import ProblemError
 from ..problem import Block, Problem
 from .per_vertex import homogeneous, stacked_positions
@@ -201,6 +201,7 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
         options={"n_handles": H, "ridge": ridge},
         metrics=metrics,
         name=f"H={H}",
+        numeric_f=lambda xv: _energy(chart.to_W(xv), vb, Y, ridge),
     )
     prob.chart = chart
     prob.structure = {
@@ -212,6 +213,15 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
         "to_W": chart.to_W,
     }
     return prob
+
+
+def _energy(W, vb, Y, ridge):
+    """``E(p, B)`` from explicit residuals (the Gram-matrix energies of the ALS kernels
+    lose about 1e-9 of it), in the flat's orthonormal gauge (3-5 ms on cat-poses)."""
+    Wq = orthonormal_gauge(W)[0]
+    z, _ = flat_coordinates(Wq, vb, Y, ridge=ridge)
+    rec = reconstruct(Wq, np.column_stack([np.ones(len(z)), z]), vb)
+    return float(((rec - Y) ** 2).sum())
 
 
 def _e_rms_normalised(gt, rec):
