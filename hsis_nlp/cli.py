@@ -180,6 +180,10 @@ def _skin_options(parser):
                         help="seconds after which the MVES grows its working set no more and "
                         "encloses the remaining points by enlarging the simplex (default: "
                         "hsis_nlp.pipeline.MVES_TIME_LIMIT, 180)")
+    parser.add_argument("--mves-rounds", choices=("barrier", "ipopt"), default="barrier",
+                        help="solver of the MVES rounds that grow the working set: barrier "
+                        "(default; a structured interior-point method, IPOPT then finishes "
+                        "from its point) or ipopt (IPOPT throughout)")
     parser.add_argument("--refine-tol", type=float, default=None,
                         help="Stage 5 stops when one iteration lowers the error by less than "
                         "this fraction (default: hsis_nlp.pipeline.REFINE_TOL, 1e-3)")
@@ -224,7 +228,8 @@ def _summary_table(report, out):
     w(f"{'closest flat':<14}{f['seconds']:>9.2f}  {f['solver']} {f['status']}, "
       f"{f['iterations']} iterations, flat E_RMS {f['e_rms']:.4f}\n")
     m = st["mves"]
-    w(f"{'mves':<14}{m['seconds']:>9.2f}  ipopt {m['status']}, {m['rounds']} rounds, "
+    w(f"{'mves':<14}{m['seconds']:>9.2f}  ipopt {m['status']}, {m['rounds']} rounds "
+      f"({m['barrier_iterations']} barrier + {m['ipopt_iterations']} IPOPT iterations), "
       f"{m['working_set']} points in the working set\n")
     w(f"{'weights':<14}{st['weights']['seconds']:>9.2f}  {st['weights']['sweeps']} active-set sweeps\n")
     if "refine" in st:
@@ -250,7 +255,7 @@ def _run_skin(rest, faces, poses, args, out_dir, pose_sources=None):
         rest, poses, faces, handles=args.handles, refine=not args.no_refine,
         flat_solver=args.flat_solver, flat_options=_key_values(args.flat_option, "--flat-option"),
         outlier_fraction=args.outlier_fraction, seed=args.seed,
-        progress=_progress(args.quiet), problems_out=problems,
+        progress=_progress(args.quiet), problems_out=problems, mves_rounds=args.mves_rounds,
         **{k: v for k, v in (("mves_time_limit", args.mves_time_limit),
                              ("refine_tol", args.refine_tol)) if v is not None},
     )

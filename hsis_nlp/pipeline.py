@@ -15,7 +15,7 @@ import numpy as np
 
 from . import __version__
 from .backends import solve
-from .bilinear import flat_coordinates, reconstruct, vertex_matrices
+from .bilinear import flat_coordinates, orthonormal_gauge, reconstruct, vertex_matrices
 from .errors import HsisError
 from .result import Status
 from .metrics import evaluate
@@ -29,9 +29,9 @@ from .stages.weights import solve_weights
 
 #: default solver options of each stage (merged under the user's)
 FLAT_DEFAULTS = {
-    # 200 sweeps on a quarter of the vertices, then 40 on all (see backends/alternating)
-    "alternating": {"max_iter": 40, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
-                    "warmup_iter": 200},
+    # 300 sweeps on a quarter of the vertices, then 10 on all (see backends/alternating)
+    "alternating": {"max_iter": 10, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
+                    "warmup_iter": 300},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
 }
 #: the constraints are linear: IPOPT may keep their Jacobians (measured 10-15% faster)
@@ -47,6 +47,15 @@ MVES_FIRST = {"mu_init": 1e-2, "mu_strategy": "monotone"}
 MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
              "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
              "mu_init": 1e-4, "mu_strategy": "monotone"}
+#: with ``mves_rounds="barrier"`` (default) the growing rounds are solved by the structured
+#: barrier back-end (loosely, like MVES_LOOSE) and each final round by it to ``tol`` before
+#: IPOPT, warm-started there, checks and finishes it (1 iteration when it agrees). Measured on
+#: the cat-poses H=10 points: MVES 3.3 s -> 0.6 s (barrier iterations 0.5-1.4 ms, IPOPT's
+#: 7-20 ms on the same working sets); H=20: 55-66 s -> 4.5 s, same log volume to 1e-3
+MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 30, "mu_init": 1e-2}
+MVES_BARRIER_WARM = {"mu_init": 1e-4}
+MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 100, "mu_init": 1e-5}
+MVES_ROUNDS = ("barrier", "ipopt")
 
 
 #: defaults of skin() that the command line shows too
@@ -139,7 +148,7 @@ def _transforms(X, P):
 def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
          flat_options=None, mves_options=None, outlier_fraction=0.0, refine_tol=REFINE_TOL,
          refine_max_iter=50, seed=0, progress=None, problems_out=None, blas_threads=1,
-         mves_time_limit=MVES_TIME_LIMIT):
+         mves_time_limit=MVES_TIME_LIMIT, mves_rounds="barrier"):
     """Inverse LBS: recover a rig with ``handles`` affine handles from an animation.
 
     Parameters
@@ -173,6 +182,11 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         Seconds after which the MVES starts no new working-set round; points
         still outside are then enclosed by enlarging the simplex (exact
         weights, not the minimum volume; reported as a warning).
+    mves_rounds : str
+        Solver of the MVES rounds that grow the working set: ``"barrier"``
+        (default; the structured barrier back-end, then IPOPT finishes each
+        final round from its point) or ``"ipopt"`` (IPOPT throughout, loose
+        while growing). Either way the last solve is IPOPT's.
     blas_threads : int or None
         BLAS threads while skinning. The products here are small and many:
         measured on cat-poses (2 cores, shared), one thread ran the flat
@@ -193,8 +207,11 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
             return skin(rest, poses, faces, handles, refine, flat_solver, flat_options,
                         mves_options, outlier_fraction, refine_tol, refine_max_iter, seed,
                         progress, problems_out, blas_threads=None,
-                        mves_time_limit=mves_time_limit)
+                        mves_time_limit=mves_time_limit, mves_rounds=mves_rounds)
     say = progress or (lambda stage, msg: None)
+    if mves_rounds not in MVES_ROUNDS:
+        raise HsisError(f"mves_rounds: expected one of {', '.join(MVES_ROUNDS)}, "
+                        f"got {mves_rounds!r}")
     t_all = time.perf_counter()
     rest, poses, faces, H = check_inputs(rest, poses, faces, handles)
     P, N, _ = poses.shape
@@ -249,7 +266,9 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         report["warnings"].append(msg)
         say("closest flat", msg)
     x_flat = res.x if np.isfinite(res.objective) else flat.x0
-    W = flat.chart.to_W(x_flat)
+    # the chart's gauge can be ill-conditioned far from its centre: the stages below
+    # work in an orthonormal basis of the same flat
+    W = orthonormal_gauge(flat.chart.to_W(x_flat))[0]
     fm = flat.stage_metrics(x_flat)
     st["closest_flat"] = {"seconds": time.perf_counter() - t, "initial_objective":
                           flat.evaluate(flat.x0), **res.summary(), "e_rms": fm["e_rms"]}
@@ -266,12 +285,11 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
     z, _ = flat_coordinates(W, vb, Y)
     mopts = dict(MVES_IPOPT)
     mopts.update(mves_options or {})
+    solves = []  # every solve of every round, both back-ends
+    deadline = None if mves_time_limit is None else time.perf_counter() + mves_time_limit
     simplex = enclosing_simplex(
-        z, lambda prob, x0, loose, lam_g0: solve(
-            prob, "ipopt",
-            {**MVES_IPOPT, **(MVES_LOOSE if loose else {}),
-             **(MVES_WARM if lam_g0 is not None else MVES_FIRST), **(mves_options or {})},
-            x0=x0, lam_g0=lam_g0),
+        z, lambda prob, x0, loose, lam_g0: _mves_round(prob, x0, loose, lam_g0, mves_rounds,
+                                                       mves_options, solves, deadline),
         outlier_fraction=outlier_fraction, seed=seed, max_time=mves_time_limit,
         progress=lambda m: say("mves", m),
     )
@@ -296,7 +314,11 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         "working_set": int(simplex.working_set.size),
         "excluded": int(simplex.excluded.size),
         "status": last.status.value,
-        "iterations": int(sum(r.iterations for r in simplex.results)),
+        "round_solver": mves_rounds,
+        "iterations": int(sum(r.iterations for r in solves)),
+        "ipopt_solves": sum(r.solver == "ipopt" for r in solves),
+        "ipopt_iterations": int(sum(r.iterations for r in solves if r.solver == "ipopt")),
+        "barrier_iterations": int(sum(r.iterations for r in solves if r.solver == "barrier")),
         "log_volume": float(-np.linalg.slogdet(simplex.A)[1]),
         "min_barycentric": float(simplex.weights.min()),
     }
@@ -344,11 +366,49 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
             "handles": H, "refine": bool(refine), "flat_solver": flat_solver,
             "flat_options": fopts, "mves_options": mopts, "outlier_fraction": outlier_fraction,
             "refine_tol": refine_tol, "refine_max_iter": refine_max_iter, "seed": seed,
-            "mves_time_limit": mves_time_limit,
+            "mves_time_limit": mves_time_limit, "mves_rounds": mves_rounds,
         },
         "versions": _versions(),
     })
     return rig, report
+
+
+def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=None):
+    """One MVES working-set solve (the ``solve`` of :func:`enclosing_simplex`).
+
+    With ``rounds="barrier"``: the barrier back-end solves the round (loosely
+    while the set grows); a final round goes on to IPOPT from the barrier's
+    point and multipliers, so that IPOPT's result is the one returned; if
+    the barrier fails, IPOPT solves the round from ``x0`` as it would
+    without it. ``log`` collects every Result. With a ``deadline``
+    (``time.perf_counter()`` seconds) each solve gets the time left, but at
+    least a second: a round started before the MVES time limit cannot run
+    far beyond it (measured before this cap: a final IPOPT solve at H=30
+    took 290 s).
+    """
+    limit = {}
+    if deadline is not None:
+        limit = {"max_time": max(deadline - time.perf_counter(), 1.0)}
+    ipopt = {**MVES_IPOPT, **(MVES_LOOSE if loose else {}),
+             **(MVES_WARM if lam_g0 is not None else MVES_FIRST), **(user_options or {})}
+    if rounds == "barrier":
+        bopts = ({**MVES_BARRIER_LOOSE, **(MVES_BARRIER_WARM if lam_g0 is not None else {})}
+                 if loose else MVES_BARRIER_FINAL)
+        bopts = {**bopts, **limit}
+        rb = solve(prob, "barrier", bopts, x0=x0, lam_g0=lam_g0)
+        log.append(rb)
+        usable = (rb.status in (Status.SUCCESS, Status.ITERATION_LIMIT)
+                  and np.isfinite(rb.objective) and rb.constraint_violation <= 1e-9)
+        if usable and loose:
+            return rb
+        if usable:
+            x0, lam_g0 = rb.x, rb.multipliers["lam_g"]
+            ipopt = {**MVES_IPOPT, **MVES_WARM, **(user_options or {})}
+    if limit:
+        ipopt.setdefault("max_wall_time", max(deadline - time.perf_counter(), 1.0))
+    r = solve(prob, "ipopt", ipopt, x0=x0, lam_g0=lam_g0)
+    log.append(r)
+    return r
 
 
 def _versions():

@@ -37,10 +37,11 @@ CONTRACT = [
     for p in ["rosenbrock", "bounded_quadratic", "equality_qp", "disc", "closest_flat",
               "mves", "weights"]
     for s in ["ipopt", "nlopt:LD_SLSQP", "nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:LD_LBFGS",
-              "nlopt:AUGLAG", "alternating"]
+              "nlopt:AUGLAG", "alternating", "barrier"]
     if not (s in ("nlopt:LD_MMA", "nlopt:LD_CCSAQ") and p in ("equality_qp", "mves", "weights"))
     and not (s == "nlopt:LD_LBFGS" and p in ("equality_qp", "disc", "mves", "weights"))
     and not (s == "alternating" and p != "closest_flat")
+    and not (s == "barrier" and p != "mves")
     # MMA / CCSAQ / AUGLAG on the flat and the weights: correct but slow, covered elsewhere
     and not (s in ("nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:AUGLAG")
              and p in ("closest_flat", "weights"))
@@ -330,3 +331,53 @@ def test_alternating_warm_up_on_a_subsample_then_every_vertex():
     assert small.iterations == 30 + 100  # the warm-up's work (200 sweeps x 0.5) in full sweeps
     with pytest.raises(SolverError, match=r"warmup_fraction must be in \[0, 1\]"):
         solve(problem, "alternating", {"warmup_fraction": 1.5})
+
+
+def test_barrier_refuses_other_stages():
+    for stage in ("closest_flat", "weights"):
+        with pytest.raises(SolverError, match="MVES problems only"):
+            solve(synthetic(stage), "barrier")
+
+
+def test_barrier_and_ipopt_agree_and_warm_start_each_other():
+    from hsis_nlp.stages.mves import mves_problem
+
+    # points of a known simplex (its corners among them): the MVES is unique (the
+    # problem is not convex; on generic clouds the two may find different local minima)
+    rng = np.random.default_rng(3)
+    S = rng.standard_normal((5, 4))
+    z = np.vstack([S, rng.dirichlet(np.ones(5), 295) @ S])
+    for facets in (None, (rng.random((300, 5)) < 0.7) | (np.arange(300) < 5)[:, None]):
+        prob = mves_problem(z, facets=facets)
+        a = solve(prob, "ipopt", {"tol": 1e-10})
+        b = solve(prob, "barrier", {"tol": 1e-10})
+        assert a.ok and b.ok, (a.message, b.message)
+        # IPOPT relaxes the bounds by 1e-8 (bound_relax_factor): its simplex is a little
+        # smaller, with weights down to -1e-8; the barrier's iterates stay inside
+        assert b.objective == pytest.approx(a.objective, rel=1e-6)
+        assert b.constraint_violation <= 1e-12  # interior iterates: feasible throughout
+        # IPOPT started from the barrier's point and multipliers (same sign convention) has
+        # nothing left to do
+        c = solve(prob, "ipopt", {"tol": 1e-8, "warm_start_init_point": "yes", "mu_init": 1e-9,
+                                  "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9},
+                  x0=b.x, lam_g0=b.multipliers["lam_g"])
+        assert c.ok and c.iterations <= 3, (c.iterations, c.message)
+        if facets is None:  # (with some facets left out, the multipliers are not unique)
+            np.testing.assert_allclose(b.multipliers["lam_g"], a.multipliers["lam_g"],
+                                       atol=1e-5)
+
+
+def test_barrier_reports_a_start_outside_and_limits():
+    from hsis_nlp.stages.mves import mves_problem
+
+    z = np.random.default_rng(4).standard_normal((50, 2))
+    prob = mves_problem(z)
+    outside = prob.x0.copy()
+    outside[:] = np.eye(3).ravel()  # the corner simplex of the unit box: points fall outside
+    r = solve(prob, "barrier", x0=outside)
+    assert r.status is Status.ERROR and "not strictly inside" in r.message
+    r = solve(prob, "barrier", {"max_iter": 2})
+    assert r.status is Status.ITERATION_LIMIT and r.iterations == 2
+    assert r.objective < prob.evaluate(prob.x0)
+    with pytest.raises(SolverError, match="bad option"):
+        solve(prob, "barrier", {"tol": "tight"})

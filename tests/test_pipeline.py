@@ -72,6 +72,28 @@ def test_mves_time_limit_is_a_warning_and_the_rig_stays_exact_on_the_flat():
     assert cut["stages"]["mves"]["log_volume"] > full["stages"]["mves"]["log_volume"]
 
 
+def test_mves_round_solvers_agree_and_the_last_solve_is_ipopt():
+    anim = make_animation(n_handles=6, n_poses=6, shape="creature", resolution=14, seed=4,
+                          noise=1e-3)
+    kw = dict(handles=6, refine=False, flat_options={"max_iter": 30})
+    _, fast = skin(anim.rest, anim.poses, anim.faces, **kw)
+    _, pure = skin(anim.rest, anim.poses, anim.faces, mves_rounds="ipopt", **kw)
+    mf, mp = fast["stages"]["mves"], pure["stages"]["mves"]
+    assert mf["complete"] and mp["complete"]
+    assert mf["round_solver"] == "barrier" and mf["barrier_iterations"] > 0
+    assert mp["barrier_iterations"] == 0 and mp["ipopt_iterations"] == mp["iterations"]
+    # IPOPT finishes the barrier's final rounds (and agrees at once)
+    assert mf["ipopt_solves"] >= 1 and mf["status"] == "success"
+    assert mf["ipopt_iterations"] <= 5 * mf["ipopt_solves"]
+    # the simplex is exact either way: the rig's error is the flat's
+    for rep in (fast, pure):
+        assert rep["e_rms"] == pytest.approx(rep["flat_lower_bound_e_rms"], rel=1e-6, abs=1e-9)
+    # a local minimum of a non-convex problem: volumes close, not equal
+    assert abs(mf["log_volume"] - mp["log_volume"]) < 0.5
+    with pytest.raises(HsisError, match="mves_rounds: expected one of barrier, ipopt"):
+        skin(anim.rest, anim.poses, anim.faces, mves_rounds="simplex", **kw)
+
+
 def test_deterministic(small):
     kw = dict(handles=3, flat_options={"max_iter": 20}, refine_max_iter=3)
     a, _ = skin(small.rest, small.poses, small.faces, **kw)

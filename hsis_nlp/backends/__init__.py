@@ -14,6 +14,7 @@ BACKENDS = {
     "ipopt": "hsis_nlp.backends.ipopt",
     "nlopt": "hsis_nlp.backends.nlopt",
     "alternating": "hsis_nlp.backends.alternating",
+    "barrier": "hsis_nlp.backends.barrier",
 }
 
 

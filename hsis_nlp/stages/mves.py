@@ -358,6 +358,8 @@ def mves_problem(z, A0=None, b0=None, facets=None):
         name=f"N={N},k={k}",
     )
     prob.simplex = unpack
+    prob.structure = {"kind": "mves_pairs", "z": z,
+                      "facets": np.ones((N, H), bool) if facets is None else facets}
     prob.hess_lag = MvesHessLag(H, prob.m)
     prob._callbacks = [lad, prob.hess_lag]  # keep the Python callbacks alive
     return prob
@@ -440,7 +442,7 @@ def _extreme_points(z, n_dirs, rng):
 
 
 def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
-                      max_rounds=30, add_per_facet=None, near=0.5, whole_points=False,
+                      max_rounds=100, add_per_facet=None, near=0.5, whole_points=False,
                       max_time=None, seed=0, progress=None):
     """Minimum-volume simplex enclosing ``z``, by a growing working set of constraints.
 
@@ -553,7 +555,7 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
         n_out = int(out.any(axis=1).sum())
         if progress:
             progress(f"MVES round {rnd + 1}: {ws.size} points, {n_in} constraints, "
-                     f"{res.status.value}{' (loose)' if loose else ''} in {res.iterations} "
+                     f"{res.solver} {res.status.value}{' (loose)' if loose else ''} in {res.iterations} "
                      f"iterations, log volume {-np.linalg.slogdet(A)[1]:.4f}, "
                      f"{n_out} points outside")
         if n_out == 0:

@@ -1,0 +1,259 @@
+"""A primal-dual barrier method for MVES problems that uses their block structure.
+
+The MVES of :mod:`hsis_nlp.stages.mves` over the rows ``theta_h = [A_h, b_h]``
+(h < k) of the simplex map, with ``zh_i = [z_i; 1]``:
+
+.. math:: \\min_\\theta -\\log|\\det A| \\quad \\text{s.t.} \\quad
+          w_{ih} = \\theta_h^T \\hat z_i \\ge 0 \\;(h < k), \\quad
+          w_{ik} = 1 - \\textstyle\\sum_h \\theta_h^T \\hat z_i \\ge 0
+
+for the (point, facet) pairs of the problem. Each Newton step of the barrier
+problem (barrier parameter ``mu``, multipliers ``lam``) solves
+
+.. math:: (\\nabla^2 f + J^T \\Sigma J + \\delta I)\\, d = -(\\nabla f - J^T \\mu / w),
+          \\quad \\Sigma = \\mathrm{diag}(\\lambda / w),
+
+and because every constraint touches one row of ``theta`` (or all rows with
+the same coefficients), ``J^T Sigma J`` is ``blockdiag(S_h) + 1 1^T (x) S_k``
+with ``S_h = sum_i Sigma_ih zh_i zh_i^T``: one (H, N) x (N, H^2) product,
+then a dense (kH, kH) Cholesky. IPOPT on the same problem factorises a
+sparse KKT system of ``n + 2m`` rows, which measured 9-20 ms per iteration on
+the cat-poses H=10 working sets (about 3000 pairs) against well under a
+millisecond here.
+
+The method is IPOPT's monotone scheme without the filter: ``mu`` falls when
+the barrier problem is solved to ``kappa mu``, steps stop at the fraction
+``tau`` of the distance to the boundary, a backtracking (Armijo) search on
+the barrier function, and ``delta`` grows until the matrix is positive
+definite (``-log|det A|`` is not convex). The pipeline uses it for the
+rounds that grow the MVES working set and leaves the final solve to IPOPT.
+"""
+
+import time
+
+import numpy as np
+
+from ..errors import SolverError
+from ..result import Result, Status
+
+DEFAULTS = {"tol": 1e-8, "mu_init": 1e-2, "kappa": 10.0, "max_iter": 200,
+            "max_time": 600.0, "tau_min": 0.99}
+
+
+def _structure(problem):
+    st = getattr(problem, "structure", None)
+    if not st or st.get("kind") != "mves_pairs":
+        raise SolverError(
+            f"barrier: the {problem.stage} problem is not an MVES problem; this back-end "
+            "solves MVES problems only (use ipopt or nlopt)"
+        )
+    return st
+
+
+def _theta_from_x(x, H):
+    """``vec(At)`` (column-major, H x H) -> ``theta`` (k, H), the first k rows of ``At``."""
+    return np.asarray(x, dtype=float).reshape(H, H, order="F")[:-1].copy()
+
+
+def _x_from_theta(theta):
+    k, H = theta.shape
+    At = np.vstack([theta, np.eye(H)[-1] - theta.sum(axis=0)])
+    return At.ravel(order="F")
+
+
+def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=None):
+    """Solve an MVES problem by the structured barrier method; returns a Result.
+
+    Options: ``tol`` (KKT error at the end, and the bound ``m mu`` on the
+    objective's distance to the KKT point for ``m`` pairs),
+    ``mu_init``, ``kappa`` (a barrier problem counts as solved when its
+    error is below ``kappa mu``), ``max_iter``, ``max_time`` (seconds),
+    ``tau_min`` (least fraction to the boundary). ``lam_g0`` (m,) warm-starts
+    the multipliers (CasADi's sign: ``-lam`` for the pairs, then the H
+    equality multipliers, which are ignored). The Result's multipliers are in
+    the same convention as IPOPT's, so either can warm-start the other.
+    """
+    if algorithm:
+        raise SolverError(f"barrier takes no algorithm (got barrier:{algorithm})")
+    st = _structure(problem)
+    opts = dict(DEFAULTS)
+    opts.update(options or {})
+    try:
+        tol, mu0, kappa = float(opts["tol"]), float(opts["mu_init"]), float(opts["kappa"])
+        max_iter, max_time = int(opts["max_iter"]), float(opts["max_time"])
+        tau_min = float(opts["tau_min"])
+    except (TypeError, ValueError) as exc:
+        raise SolverError(f"barrier: bad option value: {exc}") from exc
+    z, mask = st["z"], st["facets"]
+    N, k = z.shape
+    H = k + 1
+    n = k * H
+    x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
+    theta = _theta_from_x(x0, H)
+    Z = np.column_stack([z, np.ones(N)])
+    ZZ = (Z[:, :, None] * Z[:, None, :]).reshape(N, H * H)
+    t0 = time.perf_counter()
+
+    def weights(th):
+        U = Z @ th.T
+        return np.column_stack([U, 1.0 - U.sum(axis=1)])
+
+    def jt(v):
+        # J^T v for pair values v (N, H), zero off the mask: (k, H)
+        return (v[:, :k] - v[:, k:]).T @ Z
+
+    def barrier(th, mu):
+        W = weights(th)
+        wm = W[mask]
+        if wm.size and wm.min() <= 0:
+            return np.inf, W
+        sign, ld = np.linalg.slogdet(th[:, :k])
+        if sign == 0 or not np.isfinite(ld):
+            return np.inf, W
+        return -ld - mu * float(np.log(wm).sum()), W
+
+    mu = mu0
+    phi, W = barrier(theta, mu)
+    if not np.isfinite(phi):
+        return _result(problem, x0, Status.ERROR, "barrier: the start is not strictly inside "
+                       "the constraints (or det A = 0)", 0, t0, opts, [], None)
+    if lam_g0 is not None and np.asarray(lam_g0).size == problem.m:
+        lam = np.zeros((N, H))
+        lam[mask] = np.maximum(-np.asarray(lam_g0, dtype=float)[: int(mask.sum())], 0.0)
+        lam = np.where(mask, np.clip(lam, mu / (1e10 * W), 1e10 * mu / W), 0.0)
+    else:
+        lam = np.where(mask, mu / np.where(mask, W, 1.0), 0.0)
+    # the objective is within sum(lam w) ~ m mu of the barrier problem's: end at m mu <= tol
+    mu_end = tol / max(10.0, float(mask.sum()))
+    delta = 0.0
+    hist = []
+    status, message, it = Status.ITERATION_LIMIT, "iteration limit", 0
+    for it in range(1, max_iter + 1):
+        Ai = np.linalg.inv(theta[:, :k])
+        gf = np.zeros((k, H))
+        gf[:, :k] = -Ai.T
+        rd = float(np.abs(gf - jt(lam)).max())
+
+        def error(m):
+            return max(rd, float(np.abs((lam * W)[mask] - m).max()) if mask.any() else 0.0)
+
+        E = error(mu)
+        while E <= kappa * mu and mu > mu_end:
+            mu = max(mu_end, min(0.2 * mu, mu ** 1.5))
+            E = error(mu)
+        if mu <= mu_end and error(0.0) <= tol:
+            status, message = Status.SUCCESS, f"KKT error {error(0.0):.1e} <= tol {tol:g}"
+            it -= 1
+            break
+        if time.perf_counter() - t0 > max_time:
+            status, message = Status.TIME_LIMIT, f"time limit {max_time:g} s"
+            it -= 1
+            break
+        phi, W = barrier(theta, mu)
+        Wsafe = np.where(mask, W, 1.0)
+        sig = np.where(mask, lam / Wsafe, 0.0)
+        S = (sig.T @ ZZ).reshape(H, H, H)
+        K = np.kron(np.ones((k, k)), S[k])
+        K4 = K.reshape(k, H, k, H)
+        for h in range(k):
+            K4[h, :, h, :] += S[h]
+        # Hessian of -log|det A|: Ai[c, g] Ai[d, h] at ((h, c), (g, d))
+        K4[:, :k, :, :k] += np.einsum("cg,dh->hcgd", Ai, Ai)
+        L, delta = _regularised_cholesky(K, delta)
+        if L is None:
+            status, message = Status.NUMERICAL_TROUBLE, "Newton matrix could not be regularised"
+            break
+        gphi = gf - jt(np.where(mask, mu / Wsafe, 0.0))
+        d = _cho_solve(L, -gphi.ravel()).reshape(k, H)
+        dU = Z @ d.T
+        dW = np.column_stack([dU, -dU.sum(axis=1)])
+        dlam = np.where(mask, mu / Wsafe - lam - sig * dW, 0.0)
+        tau = max(tau_min, 1.0 - mu)
+        a_p = _max_step(W[mask], dW[mask], tau)
+        a_d = _max_step(lam[mask], dlam[mask], tau)
+        slope = float((gphi * d).sum())
+        a = a_p
+        while True:
+            phi_n, W_n = barrier(theta + a * d, mu)
+            if phi_n <= phi + 1e-4 * a * slope:
+                break
+            a /= 2
+            if a < 1e-14:
+                break
+        if a < 1e-14:
+            status, message = Status.NUMERICAL_TROUBLE, "line search failed"
+            break
+        theta = theta + a * d
+        W = W_n
+        lam = lam + a_d * dlam
+        Wsafe = np.where(mask, W, 1.0)
+        lam = np.where(mask, np.clip(lam, mu / (1e10 * Wsafe), 1e10 * mu / Wsafe), 0.0)
+        hist.append((time.perf_counter() - t0, -np.linalg.slogdet(theta[:, :k])[1]))
+    return _result(problem, _x_from_theta(theta), status, message, it, t0, opts, hist,
+                   _multipliers(theta, lam, mask, Z))
+
+
+def _regularised_cholesky(K, delta):
+    """Cholesky of ``K + delta I`` with the least ``delta`` tried (IPOPT's inertia rule)."""
+    n = K.shape[0]
+    if delta == 0.0:
+        try:
+            return np.linalg.cholesky(K), 0.0
+        except np.linalg.LinAlgError:
+            delta = 1e-4
+    else:
+        delta = max(delta / 3, 1e-20)
+    scale = max(float(np.abs(np.diag(K)).max()), 1.0)
+    while delta < 1e20 * scale:
+        try:
+            return np.linalg.cholesky(K + delta * np.eye(n)), delta
+        except np.linalg.LinAlgError:
+            delta *= 8.0 if delta > 1e-4 else 100.0
+    return None, delta
+
+
+def _cho_solve(L, r):
+    from scipy.linalg import solve_triangular
+
+    return solve_triangular(L.T, solve_triangular(L, r, lower=True), lower=False)
+
+
+def _max_step(v, dv, tau):
+    """Largest ``a <= 1`` with ``v + a dv >= (1 - tau) v``."""
+    neg = dv < 0
+    if not neg.any():
+        return 1.0
+    return min(1.0, tau * float((-v[neg] / dv[neg]).min()))
+
+
+def _multipliers(theta, lam, mask, Z):
+    """IPOPT-convention ``lam_g``: ``-lam`` of the pairs, then the equality multipliers.
+
+    Stationarity in ``At`` with ``L = f + lam_g^T g``: the multiplier of
+    ``sum_r At[r, c] = e_c`` is ``nu_c = (sum_i lam_ir zh_i)_c + [At^{-T}]_{rc}``
+    for any row ``r``; the last row is used.
+    """
+    k, H = theta.shape
+    At = np.vstack([theta, np.eye(H)[-1] - theta.sum(axis=0)])
+    G = -np.linalg.inv(At).T
+    nu = (lam.T @ Z)[k] - G[k]
+    return {"lam_g": np.concatenate([-lam[mask], nu]), "lam_x": np.zeros(H * H)}
+
+
+def _result(problem, x, status, message, it, t0, opts, hist, multipliers):
+    return Result(
+        x=x,
+        objective=problem.evaluate(x),
+        constraint_violation=problem.constraint_violation(x),
+        status=status,
+        solver="barrier",
+        native_status=status.value,
+        message=message,
+        iterations=it,
+        evaluations=it,
+        gradient_evaluations=it,
+        seconds=time.perf_counter() - t0,
+        options=opts,
+        history=hist,
+        multipliers=multipliers or {},
+    )
