@@ -350,7 +350,7 @@ def _solve_arguments(parser):
     parser.add_argument(
         "--solver", default="ipopt",
         help="ipopt, nlopt:ALGORITHM (LD_SLSQP, LD_MMA, LD_CCSAQ, LD_LBFGS, AUGLAG[:LOCAL]) "
-        "or alternating (closest flat only); default ipopt",
+        "alternating (closest flat only) or barrier (MVES only); default ipopt",
     )
     parser.add_argument(
         "--option", action="append", default=[], metavar="KEY=VALUE",

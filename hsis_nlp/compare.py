@@ -26,7 +26,8 @@ from .errors import HsisError
 from .result import Status
 
 #: the option each back-end uses for a wall-time limit (for ``time_limit``)
-TIME_OPTION = {"ipopt": "max_wall_time", "nlopt": "maxtime", "alternating": "max_time"}
+TIME_OPTION = {"ipopt": "max_wall_time", "nlopt": "maxtime", "alternating": "max_time",
+               "barrier": "max_time"}
 
 #: table columns: (key, heading)
 COLUMNS = [

@@ -1,8 +1,9 @@
 """skin(): the HSIS stages in order, and the report.
 
 files -> mesh -> Stage 1 (per-vertex transforms) -> Stage 2 (closest flat,
-a CasADi NLP) -> Stage 3 (MVES, a CasADi NLP solved by IPOPT on a growing
-working set) -> Stage 4 (weights QP) -> Stage 5 (refinement) -> Rig.
+a CasADi NLP) -> Stage 3 (MVES, a CasADi NLP on a growing working set: the
+barrier back-end grows it, IPOPT solves the final round) -> Stage 4
+(weights QP) -> Stage 5 (refinement) -> Rig.
 All stages work in normalised coordinates (rest centroid at the origin,
 half the rest bounding-box diagonal = 1); the Rig is returned in the
 input's units.

@@ -458,10 +458,11 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
     the last simplex enlarged about its centroid until the new pairs hold
     strictly (an interior start for IPOPT).
 
-    Measured with the pipeline's IPOPT options (growing rounds capped at 30
-    iterations): cat-poses H=10 in 8-10 rounds, 3-5 s; H=20 in 16 rounds,
-    66 s (the earlier whole-point working set with uncapped rounds: 4 s and
-    ~180 s on the same points).
+    Measured on the cat-poses points with the pipeline's round solvers
+    (growing rounds capped at 30 iterations): IPOPT for every round, H=10 in
+    8-10 rounds, 3-5 s, H=20 in 16 rounds, 66 s; the barrier back-end for
+    the growing rounds and IPOPT finishing the final one, H=10 in 8-10
+    rounds, 0.4-0.6 s, H=20 in 17 rounds, 4.7 s, the same log volume.
 
     Parameters
     ----------
