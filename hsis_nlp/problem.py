@@ -42,8 +42,10 @@ class Problem:
         ``"closest_flat"``, ``"mves"``, ``"weights"`` ...
     x : casadi.MX or casadi.SX, (n, 1)
         Decision vector.
-    f : casadi expression, scalar
-        Objective.
+    f : casadi expression, scalar, or callable
+        Objective; or a function of no arguments that builds it, called on
+        first use of ``problem.f`` (the closest flat's mapped objective costs
+        0.1 s to build on cat-poses, unused by the alternating back-end).
     g : casadi expression, (m, 1)
         Constraints (may be empty).
     lbx, ubx : (n,) float arrays
@@ -104,8 +106,23 @@ class Problem:
             raise ProblemError(
                 f"Problem.p_value: expected {self.p.numel()} values, got {self.p_value.size}"
             )
-        self._fg = ca.Function("fg", [self.x, self.p], [self.f, self.g])
+        if callable(self.f) and not isinstance(self.f, (ca.MX, ca.SX)):
+            # built on first use (see __getattr__): a back-end that never asks for the
+            # expression (the alternating one, with numeric_f) does not pay for it
+            self._f_builder = self.f
+            del self.f
         self._fun_cache = {}
+
+    def __getattr__(self, name):
+        # only called when normal lookup fails: the lazily built objective and function
+        d = self.__dict__
+        if name == "f" and "_f_builder" in d:
+            self.f = d.pop("_f_builder")()
+            return self.f
+        if name == "_fg":
+            self._fg = ca.Function("fg", [self.x, self.p], [self.f, self.g])
+            return self._fg
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def n(self):

@@ -235,6 +235,20 @@ def test_flat_numeric_objective_is_the_symbolic_one(anim):
     assert prob.constraint_violation(prob.x0) == 0.0
 
 
+def test_flat_symbolic_objective_is_built_only_when_asked(anim):
+    W0 = pca_flat(per_vertex_transforms(anim.rest, anim.poses, one_ring(anim.faces, len(anim.rest)),
+                                        faces=anim.faces).x, 4)
+    prob = closest_flat_problem(anim.rest, anim.poses, 4, W0)
+    res = solve(prob, "alternating", {"max_iter": 5})
+    assert "_f_builder" in prob.__dict__  # the alternating back-end never needed it
+    assert res.objective == prob.evaluate(res.x)
+    f = prob.nlp()["f"]  # first use builds it, once
+    assert "_f_builder" not in prob.__dict__ and prob.f is f
+    assert prob.evaluate_symbolic(res.x) == pytest.approx(res.objective, rel=1e-9)
+    with pytest.raises(AttributeError, match="no attribute 'nonsense'"):
+        prob.nonsense
+
+
 def test_flat_kernels_do_not_depend_on_the_gauge(anim):
     # the same flat in a badly conditioned basis: B -> B T, p -> p + B c
     from hsis_nlp.bilinear import flat_energy, orthonormal_gauge

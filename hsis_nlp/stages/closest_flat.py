@@ -165,13 +165,15 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
     P3 = 3 * P
     chart = FlatChart(W0)
     x = ca.MX.sym("x", chart.n)
-    W = chart.to_W_symbolic(x)
-    # G_all^T (3P*H, N): column i is vec(V_i W) (column-major over (r, h))
-    GT = ca.mtimes(ca.reshape(W, 4, P3 * H).T, ca.DM(vb.T))
-    term = _vertex_term(P3, H, ridge)
-    mapped = term.map("flat_terms", parallel, N, [], [0]) if parallel != "serial" else \
-        term.map("flat_terms", "serial", N, [], [0])
-    f = mapped(GT, ca.DM(Y.T))
+
+    def objective():
+        W = chart.to_W_symbolic(x)
+        # G_all^T (3P*H, N): column i is vec(V_i W) (column-major over (r, h))
+        GT = ca.mtimes(ca.reshape(W, 4, P3 * H).T, ca.DM(vb.T))
+        term = _vertex_term(P3, H, ridge)
+        mapped = term.map("flat_terms", parallel, N, [], [0]) if parallel != "serial" else \
+            term.map("flat_terms", "serial", N, [], [0])
+        return mapped(GT, ca.DM(Y.T))
     nf = chart.free.size
     blocks = {
         "p_free": Block(0, nf, (nf,)),
@@ -189,7 +191,7 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
     prob = Problem(
         stage="closest_flat",
         x=x,
-        f=f,
+        f=objective,  # built on first use
         g=None,
         lbx=None,
         ubx=None,
