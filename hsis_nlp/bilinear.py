@@ -315,9 +315,9 @@ def _flat_solve(W, vb, Y, ridge=1e-12, constants=None):
     if gauge:
         zq = ones_z_one[1:H]
         zq -= c[:, None]
-        # (numpy's solve: scipy's solve_triangular costs 0.2 ms of call overhead, measured
-        # 0.23 s over the 1200 calls of a cat-poses flat stage)
-        ones_z_one[1:H] = np.linalg.solve(R, zq)
+        # R^{-1} as a matrix product (scipy's solve_triangular costs 0.2 ms of call overhead,
+        # numpy's solve with N right-hand sides 0.16 ms; 600-1200 calls per flat stage)
+        ones_z_one[1:H] = np.linalg.inv(R) @ zq
     return ones_z_one, np.maximum(energy, 0.0)
 
 

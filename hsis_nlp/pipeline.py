@@ -30,9 +30,11 @@ from .stages.weights import solve_weights
 
 #: default solver options of each stage (merged under the user's)
 FLAT_DEFAULTS = {
-    # 300 sweeps on a quarter of the vertices, then 10 on all (see backends/alternating)
+    # 250 sweeps on a quarter of the vertices, then 10 on all (see backends/alternating);
+    # flat E_RMS on cat-poses 10 / lion-poses 10: 200 + 10 sweeps 2.926 / 2.838,
+    # 250 + 10 2.896 / 2.813, 300 + 10 2.872 / 2.796 (time about in proportion)
     "alternating": {"max_iter": 10, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
-                    "warmup_iter": 300},
+                    "warmup_iter": 250},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
 }
 #: the constraints are linear: IPOPT may keep their Jacobians (measured 10-15% faster)
@@ -52,10 +54,13 @@ MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
 #: barrier back-end (loosely, like MVES_LOOSE) and each final round by it to ``tol`` before
 #: IPOPT, warm-started there, checks and finishes it (1 iteration when it agrees). Measured on
 #: the cat-poses H=10 points: MVES 3.3 s -> 0.6 s (barrier iterations 0.5-1.4 ms, IPOPT's
-#: 7-20 ms on the same working sets); H=20: 55-66 s -> 4.5 s, same log volume to 1e-3
+#: 7-20 ms on the same working sets); H=20: 55-66 s -> 4.5 s, same log volume to 1e-3.
+#: The final barrier solve may take 300 iterations: cut at 100 on cat-poses H=25, IPOPT went
+#: on from its unconverged point for 191-220 iterations (57 s) and let 1200-1900 points out;
+#: at 300 that case took 21 s in all (looser growing rounds, 60 iterations, were no better)
 MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 30, "mu_init": 1e-2}
 MVES_BARRIER_WARM = {"mu_init": 1e-4}
-MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 100, "mu_init": 1e-5}
+MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 300, "mu_init": 1e-5}
 MVES_ROUNDS = ("barrier", "ipopt")
 
 
@@ -332,6 +337,7 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
     G = vertex_matrices(X, vb)
     w, sweeps, conv = solve_weights(G, Y, w0=simplex.weights)
     E4 = float(((np.einsum("nrh,nh->nr", G, w) - Y) ** 2).sum())
+    del G  # (N, 3P, H): 291 MB on horse-gallop H=30; refine makes its own
     st["weights"] = {"seconds": time.perf_counter() - t, "sweeps": int(sweeps),
                      "converged": bool(conv.all()), "energy": E4}
     say("weights", f"{sweeps} active-set sweeps, E_RMS ~ {1000 * np.sqrt(E4 / Y.size):.4f}")

@@ -46,12 +46,15 @@ def refine(vb, Y, handles, weights, tol=1e-4, max_iter=50, max_time=120.0, progr
     t0 = time.perf_counter()
     G = vertex_matrices(handles, vb)
     E = float(((np.einsum("nrh,nh->nr", G, weights) - Y) ** 2).sum())
+    # one (N, 3P, H) array alive at a time: 291 MB each on horse-gallop H=30
+    del G
     hist = [E]
     for it in range(1, max_iter + 1):
         Xn = handles_given_coefficients(weights, vb, Y)
         Gn = vertex_matrices(Xn, vb)
         wn, _, _ = solve_weights(Gn, Y, w0=weights)
         En = float(((np.einsum("nrh,nh->nr", Gn, wn) - Y) ** 2).sum())
+        del Gn
         if not En <= E:  # numerical noise at convergence: keep the better point
             break
         dec = (E - En) / max(E, 1e-300)
