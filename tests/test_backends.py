@@ -381,3 +381,60 @@ def test_barrier_reports_a_start_outside_and_limits():
     assert r.objective < prob.evaluate(prob.x0)
     with pytest.raises(SolverError, match="bad option"):
         solve(prob, "barrier", {"tol": "tight"})
+
+
+@pytest.mark.parametrize("options,name", [
+    ({"tol": 0}, "tol"), ({"tol": -1e-8}, "tol"), ({"mu_init": 0}, "mu_init"),
+    ({"mu_init": -1e-2}, "mu_init"), ({"kappa": 0}, "kappa"), ({"tau_min": 0}, "tau_min"),
+    ({"tau_min": 1.5}, "tau_min"), ({"max_iter": -1}, "max_iter"),
+    ({"tol": float("nan")}, "tol"),
+])
+def test_barrier_refuses_option_values_it_cannot_work_with(options, name):
+    from hsis_nlp.stages.mves import mves_problem
+
+    # mu_init -1e-2 ran 200 iterations on negative multipliers and returned an
+    # iteration-limit point the pipeline would take; tol 0 could never succeed
+    prob = mves_problem(np.random.default_rng(4).standard_normal((50, 2)))
+    with pytest.raises(SolverError, match=f"barrier: {name} must be"):
+        solve(prob, "barrier", options)
+
+
+def test_barrier_checks_the_size_and_values_of_its_warm_start():
+    from hsis_nlp.stages.mves import mves_problem
+
+    prob = mves_problem(np.random.default_rng(4).standard_normal((50, 2)))
+    # a lam_g0 of the wrong size was ignored without a word (IPOPT reports an error)
+    with pytest.raises(SolverError, match=rf"lam_g0 has 5 entries, the problem has {prob.m}"):
+        solve(prob, "barrier", lam_g0=np.ones(5))
+    # NaN multipliers reached scipy's triangular solve: a ValueError, not a Result
+    with pytest.raises(SolverError, match="lam_g0 holds NaN or Inf"):
+        solve(prob, "barrier", lam_g0=np.full(prob.m, np.nan))
+    with pytest.raises(SolverError, match=rf"x0 has 3 entries, the problem has {prob.n}"):
+        solve(prob, "barrier", x0=np.ones(3))
+    r = solve(prob, "barrier", lam_g0=-np.ones(prob.m))
+    assert r.ok
+
+
+def test_barrier_warm_start_with_a_left_out_pair_exactly_on_its_facet():
+    import warnings
+
+    from hsis_nlp.stages.mves import mves_problem
+
+    z = np.random.default_rng(2).dirichlet(np.ones(3), 40)[:, :2] * 0.5 + 0.1
+    z = np.vstack([z, [[0.0, 0.3]]])  # w_0 = 0 exactly in the start A = I, b = 0
+    facets = np.ones((41, 3), bool)
+    facets[-1, 0] = False
+    prob = mves_problem(z, np.eye(2), np.zeros(2), facets=facets)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # was: divide by zero in the multipliers' clip
+        r = solve(prob, "barrier", lam_g0=np.zeros(prob.m))
+    assert r.ok, r.message
+
+
+def test_barrier_newton_matrix_that_is_not_finite_is_numerical_trouble():
+    from hsis_nlp.backends.barrier import _regularised_cholesky
+
+    # np.linalg.cholesky returns NaN for a NaN matrix instead of failing
+    for delta in (0.0, 1e-3):
+        L, _ = _regularised_cholesky(np.array([[np.nan, 0.0], [0.0, 1.0]]), delta)
+        assert L is None

@@ -68,10 +68,11 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     objective's distance to the KKT point for ``m`` pairs),
     ``mu_init``, ``kappa`` (a barrier problem counts as solved when its
     error is below ``kappa mu``), ``max_iter``, ``max_time`` (seconds),
-    ``tau_min`` (least fraction to the boundary). ``lam_g0`` (m,) warm-starts
-    the multipliers (CasADi's sign: ``-lam`` for the pairs, then the H
-    equality multipliers, which are ignored). The Result's multipliers are in
-    the same convention as IPOPT's, so either can warm-start the other.
+    ``tau_min`` (least fraction to the boundary, in (0, 1)); values it
+    cannot work with raise SolverError. ``lam_g0`` (m,) warm-starts the
+    multipliers (CasADi's sign: ``-lam`` for the pairs, then the H equality
+    multipliers, which are ignored). The Result's multipliers are in the
+    same convention as IPOPT's, so either can warm-start the other.
     """
     if algorithm:
         raise SolverError(f"barrier takes no algorithm (got barrier:{algorithm})")
@@ -84,11 +85,30 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         tau_min = float(opts["tau_min"])
     except (TypeError, ValueError) as exc:
         raise SolverError(f"barrier: bad option value: {exc}") from exc
+    for name, v, ok, what in (("tol", tol, tol > 0, "a positive number"),
+                              ("mu_init", mu0, 0 < mu0 < np.inf, "a positive number"),
+                              ("kappa", kappa, kappa > 0, "a positive number"),
+                              ("tau_min", tau_min, 0 < tau_min < 1, "in (0, 1)"),
+                              ("max_iter", max_iter, max_iter >= 0, "a count >= 0")):
+        if not ok:  # (NaN fails every comparison)
+            raise SolverError(f"barrier: {name} must be {what}, got {v}")
     z, mask = st["z"], st["facets"]
     N, k = z.shape
     H = k + 1
     n = k * H
     x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
+    if x0.size != problem.n:
+        raise SolverError(f"barrier: x0 has {x0.size} entries, the problem has {problem.n} "
+                          f"variables (vec(At), H = {H}); pass a point of this problem")
+    if lam_g0 is not None:
+        lam_g0 = np.asarray(lam_g0, dtype=float).ravel()
+        if lam_g0.size != problem.m:
+            raise SolverError(
+                f"barrier: lam_g0 has {lam_g0.size} entries, the problem has {problem.m} "
+                "constraints (its pairs, then the H equalities); pass this problem's "
+                "multipliers or none")
+        if not np.isfinite(lam_g0).all():
+            raise SolverError("barrier: lam_g0 holds NaN or Inf; pass finite multipliers or none")
     theta = _theta_from_x(x0, H)
     Z = np.column_stack([z, np.ones(N)])
     ZZ = (Z[:, :, None] * Z[:, None, :]).reshape(N, H * H)
@@ -117,12 +137,13 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     if not np.isfinite(phi):
         return _result(problem, x0, Status.ERROR, "barrier: the start is not strictly inside "
                        "the constraints (or det A = 0)", 0, t0, opts, [], None)
-    if lam_g0 is not None and np.asarray(lam_g0).size == problem.m:
+    Wsafe = np.where(mask, W, 1.0)  # pairs left out may have w <= 0
+    if lam_g0 is not None:
         lam = np.zeros((N, H))
-        lam[mask] = np.maximum(-np.asarray(lam_g0, dtype=float)[: int(mask.sum())], 0.0)
-        lam = np.where(mask, np.clip(lam, mu / (1e10 * W), 1e10 * mu / W), 0.0)
+        lam[mask] = np.maximum(-lam_g0[: int(mask.sum())], 0.0)
+        lam = np.where(mask, np.clip(lam, mu / (1e10 * Wsafe), 1e10 * mu / Wsafe), 0.0)
     else:
-        lam = np.where(mask, mu / np.where(mask, W, 1.0), 0.0)
+        lam = np.where(mask, mu / Wsafe, 0.0)
     # the objective is within sum(lam w) ~ m mu of the barrier problem's: end at m mu <= tol
     mu_end = tol / max(10.0, float(mask.sum()))
     delta = 0.0
@@ -196,6 +217,8 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
 def _regularised_cholesky(K, delta):
     """Cholesky of ``K + delta I`` with the least ``delta`` tried (IPOPT's inertia rule)."""
     n = K.shape[0]
+    if not np.isfinite(K).all():  # np.linalg.cholesky returns NaN for NaN without failing
+        return None, delta
     if delta == 0.0:
         try:
             return np.linalg.cholesky(K), 0.0
