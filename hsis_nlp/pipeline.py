@@ -374,6 +374,9 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
             "flat_options": fopts, "mves_options": mopts, "outlier_fraction": outlier_fraction,
             "refine_tol": refine_tol, "refine_max_iter": refine_max_iter, "seed": seed,
             "mves_time_limit": mves_time_limit, "mves_rounds": mves_rounds,
+            "mves_barrier_options": ({"growing": MVES_BARRIER_LOOSE, "warm": MVES_BARRIER_WARM,
+                                      "final": MVES_BARRIER_FINAL}
+                                     if mves_rounds == "barrier" else None),
         },
         "versions": _versions(),
     })
@@ -385,13 +388,14 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
 
     With ``rounds="barrier"``: the barrier back-end solves the round (loosely
     while the set grows); a final round goes on to IPOPT from the barrier's
-    point and multipliers, so that IPOPT's result is the one returned; if
-    the barrier fails, IPOPT solves the round from ``x0`` as it would
-    without it. ``log`` collects every Result. With a ``deadline``
-    (``time.perf_counter()`` seconds) each solve gets the time left, but at
-    least a second: a round started before the MVES time limit cannot run
-    far beyond it (measured before this cap: a final IPOPT solve at H=30
-    took 290 s).
+    point and multipliers, so that IPOPT's result is the one returned (also
+    when the barrier stopped at its iteration or time limit: its iterates
+    are strictly feasible); if the barrier fails, IPOPT solves the round
+    from ``x0`` as it would without it. ``log`` collects every Result. With
+    a ``deadline`` (``time.perf_counter()`` seconds) each solve gets the
+    time left, but at least a second: a round started before the MVES time
+    limit cannot run far beyond it (measured before this cap: a final IPOPT
+    solve at H=30 took 290 s).
     """
     limit = {}
     if deadline is not None:
@@ -404,7 +408,8 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
         bopts = {**bopts, **limit}
         rb = solve(prob, "barrier", bopts, x0=x0, lam_g0=lam_g0)
         log.append(rb)
-        usable = (rb.status in (Status.SUCCESS, Status.ITERATION_LIMIT)
+        # its iterates are strictly feasible: a point cut by a limit is a usable start
+        usable = (rb.status in (Status.SUCCESS, Status.ITERATION_LIMIT, Status.TIME_LIMIT)
                   and np.isfinite(rb.objective) and rb.constraint_violation <= 1e-9)
         if usable and loose:
             return rb

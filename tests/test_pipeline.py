@@ -81,6 +81,8 @@ def test_mves_round_solvers_agree_and_the_last_solve_is_ipopt():
     mf, mp = fast["stages"]["mves"], pure["stages"]["mves"]
     assert mf["complete"] and mp["complete"]
     assert mf["round_solver"] == "barrier" and mf["barrier_iterations"] > 0
+    assert fast["options"]["mves_barrier_options"]["final"]["tol"] > 0
+    assert pure["options"]["mves_barrier_options"] is None
     assert mp["barrier_iterations"] == 0 and mp["ipopt_iterations"] == mp["iterations"]
     # IPOPT finishes the barrier's final rounds (and agrees at once)
     assert mf["ipopt_solves"] >= 1 and mf["status"] == "success"
@@ -92,6 +94,28 @@ def test_mves_round_solvers_agree_and_the_last_solve_is_ipopt():
     assert abs(mf["log_volume"] - mp["log_volume"]) < 0.5
     with pytest.raises(HsisError, match="mves_rounds: expected one of barrier, ipopt"):
         skin(anim.rest, anim.poses, anim.faces, mves_rounds="simplex", **kw)
+
+
+def test_mves_round_keeps_the_barrier_point_of_a_time_limit(monkeypatch):
+    from hsis_nlp import pipeline
+    from hsis_nlp.result import Status
+    from hsis_nlp.stages.mves import mves_problem
+
+    # the barrier's iterates are strictly feasible: one cut by the time limit is as good a
+    # start as one cut by its iteration limit. It was thrown away and IPOPT restarted from
+    # the round's start (measured: a final round of 3000 points, H=25, deadline passed:
+    # barrier 1.0 s to objective 102.8, then IPOPT 3.9 s more, returning 112.5)
+    prob = mves_problem(np.random.default_rng(0).standard_normal((200, 4)))
+    monkeypatch.setitem(pipeline.MVES_BARRIER_LOOSE, "max_time", 0.0)
+    monkeypatch.setitem(pipeline.MVES_BARRIER_FINAL, "max_time", 0.0)
+    log = []
+    r = pipeline._mves_round(prob, prob.x0, True, None, "barrier", None, log)
+    assert [x.solver for x in log] == ["barrier"] and r.status is Status.TIME_LIMIT
+    log = []
+    r = pipeline._mves_round(prob, prob.x0, False, None, "barrier", None, log)
+    assert [x.solver for x in log] == ["barrier", "ipopt"] and log[0].status is Status.TIME_LIMIT
+    assert r.options["warm_start_init_point"] == "yes"  # from the barrier's point and multipliers
+    assert r.ok
 
 
 def test_deterministic(small):
