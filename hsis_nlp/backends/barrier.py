@@ -122,18 +122,24 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         # J^T v for pair values v (N, H), zero off the mask: (k, H)
         return (v[:, :k] - v[:, k:]).T @ Z
 
+    def log_barrier(W):
+        wm = W[mask]
+        return float(np.log(wm).sum()) if wm.size else 0.0
+
     def barrier(th, mu):
+        # (barrier function, weights, log|det A|): the last two are kept for the next
+        # iteration, which then only re-weighs the barrier term for its mu
         W = weights(th)
         wm = W[mask]
         if wm.size and wm.min() <= 0:
-            return np.inf, W
+            return np.inf, W, -np.inf
         sign, ld = np.linalg.slogdet(th[:, :k])
         if sign == 0 or not np.isfinite(ld):
-            return np.inf, W
-        return -ld - mu * float(np.log(wm).sum()), W
+            return np.inf, W, -np.inf
+        return -ld - mu * log_barrier(W), W, ld
 
     mu = mu0
-    phi, W = barrier(theta, mu)
+    phi, W, ld = barrier(theta, mu)
     if not np.isfinite(phi):
         return _result(problem, x0, Status.ERROR, "barrier: the start is not strictly inside "
                        "the constraints (or det A = 0)", 0, t0, opts, [], None)
@@ -170,7 +176,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
             status, message = Status.TIME_LIMIT, f"time limit {max_time:g} s"
             it -= 1
             break
-        phi, W = barrier(theta, mu)
+        phi = -ld - mu * log_barrier(W)
         Wsafe = np.where(mask, W, 1.0)
         sig = np.where(mask, lam / Wsafe, 0.0)
         S = (sig.T @ ZZ).reshape(H, H, H)
@@ -195,7 +201,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         slope = float((gphi * d).sum())
         a = a_p
         while True:
-            phi_n, W_n = barrier(theta + a * d, mu)
+            phi_n, W_n, ld_n = barrier(theta + a * d, mu)
             if phi_n <= phi + 1e-4 * a * slope:
                 break
             a /= 2
@@ -205,11 +211,11 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
             status, message = Status.NUMERICAL_TROUBLE, "line search failed"
             break
         theta = theta + a * d
-        W = W_n
+        W, ld = W_n, ld_n
         lam = lam + a_d * dlam
         Wsafe = np.where(mask, W, 1.0)
         lam = np.where(mask, np.clip(lam, mu / (1e10 * Wsafe), 1e10 * mu / Wsafe), 0.0)
-        hist.append((time.perf_counter() - t0, -np.linalg.slogdet(theta[:, :k])[1]))
+        hist.append((time.perf_counter() - t0, -ld))
     return _result(problem, _x_from_theta(theta), status, message, it, t0, opts, hist,
                    _multipliers(theta, lam, mask, Z))
 
