@@ -241,16 +241,49 @@ def _summary_table(report, out):
         w(f"warning: {msg}\n")
 
 
-def _run_skin(rest, faces, poses, args, out_dir, pose_sources=None):
-    """Run the pipeline, then write rig.npz and report.json into out_dir atomically."""
-    import os
-    import shutil
-    import tempfile
+def _problem_stems(n_vertices, handles):
+    """Stems of the problem files ``--save-problems`` writes (see problem_file.problem_stem)."""
+    from .problem_file import problem_stem
 
+    H = int(handles)
+    return [problem_stem("closest_flat", f"H={H}"),
+            problem_stem("mves", f"N={n_vertices},k={H - 1}"),
+            problem_stem("weights", f"N={n_vertices},H={H}")]
+
+
+def _check_skin_outputs(args, out_dir, anim):
+    """Check every output of a skin run before the work: OutputDir of OUT (and --save-problems)."""
+    from .output import OutputDir
+
+    inputs = list(anim.paths) if hasattr(anim, "paths") else []
+    out = OutputDir(out_dir, "-o", inputs=inputs)
+    names = ["rig.npz", "report.json"]
+    if getattr(args, "write_poses", False):
+        names += [f"poses/{n}" for n in _pose_file_names(anim.poses.shape[0])]
+    out.check(names)
+    pout = None
+    if getattr(args, "save_problems", None):
+        pout = OutputDir(args.save_problems, "--save-problems", inputs=inputs)
+        pout.check([stem + ext for stem in _problem_stems(anim.rest.shape[0], args.handles)
+                    for ext in (".json", ".npz")])
+    return out, pout
+
+
+def _pose_file_names(n_poses):
+    width = max(4, len(str(n_poses)))  # write_obj_sequence's default names
+    return [f"{p + 1:0{width}d}.obj" for p in range(n_poses)]
+
+
+def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=None):
+    """Run the pipeline, then write rig.npz and report.json (and poses/) into ``out`` together.
+
+    ``out`` and ``problems_out`` are the :class:`~hsis_nlp.output.OutputDir` of
+    OUT and of ``--save-problems`` (None: none), checked before the work.
+    """
     from .pipeline import skin
     from .rig import save_rig, write_obj_sequence
 
-    problems = [] if getattr(args, "save_problems", None) else None
+    problems = [] if problems_out is not None else None
     rig, report = skin(
         rest, poses, faces, handles=args.handles, refine=not args.no_refine,
         flat_solver=args.flat_solver, flat_options=_key_values(args.flat_option, "--flat-option"),
@@ -260,30 +293,23 @@ def _run_skin(rest, faces, poses, args, out_dir, pose_sources=None):
                              ("refine_tol", args.refine_tol)) if v is not None},
     )
     report["inputs"] = pose_sources or {}
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".hsis-", dir=out_dir.parent))
-    try:
-        save_rig(tmp / "rig.npz", rig)
+    with out.batch(replace_stale=["poses"] if getattr(args, "write_poses", False) else ()) as b:
+        save_rig(b.path("rig.npz"), rig)
         if getattr(args, "write_poses", False):
-            write_obj_sequence(tmp / "poses", rig.reconstruct(rest), faces)
-        with open(tmp / "report.json", "w") as fh:
-            json.dump(report, fh, indent=1, default=str)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for item in tmp.iterdir():
-            target = out_dir / item.name
-            if target.is_dir():
-                shutil.rmtree(target)
-            os.replace(item, target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+            recon = rig.reconstruct(rest)
+            for name, pose in zip(_pose_file_names(len(recon)), recon):
+                write_obj_sequence(b.path(f"poses/{name}").parent, pose[None], faces,
+                                   names=[b.path(f"poses/{name}").name])
+        b.write_text("report.json", json.dumps(report, indent=1, default=str))
     if problems:
-        from .problem_file import save_problem
+        from .problem_file import problem_stem, save_problem
 
-        pdir = Path(args.save_problems)
-        pdir.mkdir(parents=True, exist_ok=True)
+        written = []
         for prob in problems:
-            save_problem(pdir, prob, provenance={"command": "hsis skin", **(pose_sources or {})})
+            m = save_problem(problems_out.path / problem_stem(prob.stage, prob.name), prob,
+                             provenance={"command": "hsis skin", **(pose_sources or {})})
+            written += [m.name, m.with_suffix(".npz").name]
+        problems_out.adopt(written)
     return rig, report
 
 
@@ -291,10 +317,16 @@ def _run_skin(rest, faces, poses, args, out_dir, pose_sources=None):
 def _skin(args):
     from .mesh import load_animation
 
+    from .output import check_folder
+
+    check_folder(args.out, "-o")
+    if args.save_problems:
+        check_folder(args.save_problems, "--save-problems")
     anim = load_animation(args.rest, _poses_spec(args.poses))
     rest, faces, poses = anim
-    _, report = _run_skin(rest, faces, poses, args, args.out,
-                          {"rest": str(args.rest), "poses": list(args.poses)})
+    out, pout = _check_skin_outputs(args, args.out, anim)
+    _, report = _run_skin(rest, faces, poses, args, out,
+                          {"rest": str(args.rest), "poses": list(args.poses)}, pout)
     _summary_table(report, sys.stdout)
     sys.stdout.write(f"wrote {Path(args.out) / 'rig.npz'} and {Path(args.out) / 'report.json'}\n")
     return 0
@@ -312,12 +344,21 @@ def _demo(args):
     from .metrics import evaluate
     from .synthetic import demo_animation, write_animation
 
-    anim = demo_animation(seed=args.seed)
+    from .output import OutputDir
+
     out = Path(args.out)
+    anim_out = OutputDir(out / "animation", "-o")
+    res_out = OutputDir(out / "result", "-o")
+    anim = demo_animation(seed=args.seed)
+    anim_names = (["rest.obj", "rig.npz"]
+                  + [f"poses/{n}" for n in _pose_file_names(len(anim.poses))])
+    anim_out.check(anim_names)
+    res_out.check(["rig.npz", "report.json"])
     paths = write_animation(out / "animation", anim)
+    anim_out.adopt(anim_names)
     sys.stdout.write(f"{anim.summary()}\nwrote the example to {out / 'animation'}\n")
     gt = evaluate(anim.rest, anim.poses, anim.rig)
-    rig, report = _run_skin(anim.rest, anim.faces, anim.poses, args, out / "result",
+    rig, report = _run_skin(anim.rest, anim.faces, anim.poses, args, res_out,
                             {"rest": str(paths.rest), "poses": [str(p) for p in paths.poses]})
     _summary_table(report, sys.stdout)
     sys.stdout.write(f"\n{'rig':<22}{'handles':>8}{'E_RMS':>12}{'max dist':>12}\n")
@@ -394,6 +435,10 @@ def _solve(args):
     from .compare import parse_spec, solver_options
     from .problem_file import check_reference, load_problem
 
+    if args.out:
+        from .output import check_output_file
+
+        check_output_file(args.out, "--out", inputs=[args.file])
     problem = load_problem(args.file)
     opts = solver_options(args.solver, {args.solver: _key_values(args.option)}, args.time_limit)
     result = solve(problem, parse_spec(args.solver)[0], opts)
@@ -405,7 +450,9 @@ def _solve(args):
         d["stage"] = problem.stage
         d["metrics"] = problem.stage_metrics(result.x)
         d["reference_check"] = ref
-        Path(args.out).write_text(json.dumps(d, indent=1) + "\n")
+        from .output import write_output_file
+
+        write_output_file(args.out, json.dumps(d, indent=1) + "\n", "--out")
     return 0 if result.ok else 1
 
 
@@ -442,7 +489,16 @@ def _compare(args):
         target, slash, name = key.rpartition("/")
         for s in ([target] if slash else solvers):
             options.setdefault(s, {})[name] = value
+    out = None
+    if args.out:
+        from .output import OutputDir
+
+        out = OutputDir(args.out, "--out", inputs=args.files)
     problems = [load_problem(f) for f in args.files]
+    if out is not None:
+        from .compare import output_names, problem_label
+
+        out.check(output_names([problem_label(p) for p in problems], not args.no_plots))
 
     def progress(row):
         print(f"{row['problem']:<28} {row['solver']:<22} {row['status']:<18} "
@@ -457,7 +513,8 @@ def _compare(args):
                        + [f"--option {shlex.quote(o)}" for o in args.option]
                        + ([f"--time-limit {args.time_limit:g}"] if args.time_limit else [])
                        + [f"--out {args.out}"])
-        written = write_outputs(rows, args.out, command=cmd, plots=not args.no_plots)
+        written = write_outputs(rows, args.out, command=cmd, plots=not args.no_plots,
+                                inputs=args.files)
         print(f"wrote {written['markdown']}, {written['csv']} and "
               f"{len(written['plots'])} plots", file=sys.stderr)
     return 0

@@ -23,6 +23,7 @@ import numpy as np
 
 from .backends import parse_solver, solve
 from .errors import HsisError
+from .output import atomic_open
 from .result import Status
 
 #: the option each back-end uses for a wall-time limit (for ``time_limit``)
@@ -328,17 +329,18 @@ def write_csv(rows, path):
     ----------
     rows : list of dict
     path : str or os.PathLike
+        Written atomically.
     """
     keys = [k for k, _ in COLUMNS] + ["better", "stage", "reference", "reference_tolerance",
                                       "build_seconds", "native_status", "message"]
-    with open(path, "w", newline="") as fh:
+    with atomic_open(path, "w") as fh:
         w = csv.writer(fh)
         w.writerow(keys)
         for r in rows:
             w.writerow(["" if r.get(k) is None else r.get(k) for k in keys])
 
 
-def plot_histories(rows, out_dir):
+def plot_histories(rows, out_dir, batch=None):
     """One PNG per problem: objective against seconds, one line per solver.
 
     matplotlib (Agg) is imported here only. A problem whose objectives are all
@@ -353,6 +355,8 @@ def plot_histories(rows, out_dir):
     ----------
     rows : list of dict
     out_dir : str or os.PathLike
+    batch : hsis_nlp.output.Batch, optional
+        Write through this batch of an OutputDir (all outputs appear together).
 
     Returns
     -------
@@ -415,7 +419,11 @@ def plot_histories(rows, out_dir):
             ax.legend(fontsize=8)
         fig.tight_layout()
         path = out_dir / f"{_file_name(label)}.png"
-        fig.savefig(path)
+        if batch is not None:
+            fig.savefig(batch.path(path.name), format="png")
+        else:
+            with atomic_open(path, "wb") as fh:
+                fig.savefig(fh, format="png")
         plt.close(fig)
         written.append(path)
     return written
@@ -425,8 +433,19 @@ def _file_name(label):
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(label)).strip("_") or "problem"
 
 
-def write_outputs(rows, out_dir, command=None, plots=True):
+def output_names(labels, plots=True):
+    """The files :func:`write_outputs` writes for problems of these labels (to check first)."""
+    names = ["table.md", "table.csv", "results.json"]
+    if plots:
+        names += [f"{_file_name(label)}.png" for label in dict.fromkeys(labels)]
+    return names
+
+
+def write_outputs(rows, out_dir, command=None, plots=True, inputs=()):
     """Write ``table.md``, ``table.csv``, ``results.json`` and the PNGs into ``out_dir``.
+
+    Through :class:`hsis_nlp.output.OutputDir`: the files appear together,
+    and a file there that hsis did not write is never replaced.
 
     Parameters
     ----------
@@ -435,25 +454,29 @@ def write_outputs(rows, out_dir, command=None, plots=True):
     command : str, optional
         The command that made the table (written at the top of table.md).
     plots : bool
+    inputs : sequence of path, optional
+        The problem files (never written over; their folder is not an output folder).
 
     Returns
     -------
     dict of str to pathlib.Path or list
         ``markdown``, ``csv``, ``json`` and ``plots``.
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    md = out_dir / "table.md"
+    from .output import OutputDir
+
+    out = OutputDir(out_dir, "compare --out", inputs=inputs)
+    out.check(output_names([r["problem"] for r in rows], plots))
     text = markdown_table(rows)
     if command:
         text = f"Made by `{command}`\n\n" + text
-    md.write_text(text)
-    cp = out_dir / "table.csv"
-    write_csv(rows, cp)
-    jp = out_dir / "results.json"
-    jp.write_text(json.dumps([_json_row(r) for r in rows], indent=1, allow_nan=True) + "\n")
-    pngs = plot_histories(rows, out_dir) if plots else []
-    return {"markdown": md, "csv": cp, "json": jp, "plots": pngs}
+    with out.batch() as b:
+        b.write_text("table.md", text)
+        write_csv(rows, b.path("table.csv"))
+        b.write_text("results.json",
+                     json.dumps([_json_row(r) for r in rows], indent=1, allow_nan=True) + "\n")
+        pngs = plot_histories(rows, out.path, batch=b) if plots else []
+    return {"markdown": out.path / "table.md", "csv": out.path / "table.csv",
+            "json": out.path / "results.json", "plots": pngs}
 
 
 def _json_row(r):

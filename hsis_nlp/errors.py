@@ -24,3 +24,7 @@ class ProblemError(HsisError):
 
 class SolverError(HsisError):
     """A solver name or option is unknown, or the solver cannot take the problem."""
+
+
+class OutputError(HsisError):
+    """An output path cannot be written, or writing it would lose a file hsis did not write."""

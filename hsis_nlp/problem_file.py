@@ -45,6 +45,7 @@ import numpy as np
 
 from . import __version__
 from .errors import HsisError, ProblemError
+from .output import atomic_open, check_folder
 
 #: the manifest format this module writes (and the only one it reads)
 FORMAT_VERSION = 1
@@ -154,6 +155,11 @@ def _safe_name(s):
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", str(s)).strip("_.") or "problem"
 
 
+def problem_stem(stage, name=None):
+    """The file stem :func:`save_problem` gives a problem saved into a directory."""
+    return _safe_name(f"{stage}-{name}" if name else stage)
+
+
 def reference_from(problem, result, objective_tol=None, e_rms_tol=None):
     """A manifest reference made from a (well-converged) Result.
 
@@ -220,7 +226,7 @@ def save_problem(path, problem, reference=None, provenance=None):
         )
     p = Path(path)
     if p.is_dir():
-        stem = _safe_name(f"{problem.stage}-{problem.name}" if problem.name else problem.stage)
+        stem = problem_stem(problem.stage, problem.name)
         p = p / stem
     manifest_path, npz_path = _paths(p)
     arrays = {}
@@ -274,13 +280,12 @@ def save_problem(path, problem, reference=None, provenance=None):
         "reference": _jsonable(reference, "reference"),
         "provenance": _jsonable(prov, "provenance"),
     }
+    check_folder(manifest_path.parent, "save_problem")
     manifest_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp_npz = npz_path.with_name(npz_path.name + ".tmp.npz")
-    np.savez_compressed(tmp_npz, **arrays)
-    os.replace(tmp_npz, npz_path)
-    tmp_json = manifest_path.with_name(manifest_path.name + ".tmp")
-    tmp_json.write_text(_dumps(manifest) + "\n")
-    os.replace(tmp_json, manifest_path)
+    with atomic_open(npz_path, "wb", error=ProblemError) as f:
+        np.savez_compressed(f, **arrays)
+    with atomic_open(manifest_path, "w", error=ProblemError) as f:
+        f.write(_dumps(manifest) + "\n")
     return manifest_path
 
 
@@ -625,6 +630,9 @@ def compile_recipe(path, cache=None, force=False):
     for key in ("dataset", "n_handles"):
         if key not in recipe:
             raise ProblemError(f"recipe {rpath}: missing the {key!r} entry")
+    # where the recipe is compiled: checked before anything is read or built
+    check_folder(Path(cache) if cache is not None else cache_dir(),
+                 "the recipe cache (HSIS_CACHE)" if cache is None else "cache")
     rest_path, poses_glob = dataset_paths(recipe["dataset"])
     if not Path(rest_path).exists():
         raise ProblemError(
@@ -642,9 +650,8 @@ def compile_recipe(path, cache=None, force=False):
         m = json.loads(manifest_path.read_text())
         if m.get("reference") != recipe.get("reference"):
             m["reference"] = recipe.get("reference")
-            tmp = manifest_path.with_name(manifest_path.name + ".tmp")
-            tmp.write_text(_dumps(m) + "\n")
-            os.replace(tmp, manifest_path)
+            with atomic_open(manifest_path, "w", error=ProblemError) as f:
+                f.write(_dumps(m) + "\n")
         return manifest_path
     anim = load_animation(rest_path, poses_glob)
     problem = flat_problem_from_animation(anim.rest, anim.faces, anim.poses, recipe["n_handles"])

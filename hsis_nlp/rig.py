@@ -31,15 +31,13 @@ OBJ sequences (:func:`write_obj_sequence`)
     One OBJ per pose, with the rest mesh's faces.
 
 Every file is written to a temporary file in the destination folder and
-moved into place with :func:`os.replace`, so a reader never sees a
-half-written file.
+moved into place with :func:`os.replace` (:func:`hsis_nlp.output.atomic_open`),
+so a reader never sees a half-written file.
 """
 
 import contextlib
 import json
-import os
 import re
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RigError
+from .output import atomic_open
 
 
 @dataclass
@@ -161,47 +160,11 @@ def lbs(rest, weights, transforms):
 
 
 # ---------------------------------------------------------------------------
-# atomic writing
+# atomic writing (hsis_nlp.output)
 
 
-def _umask():
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_FILE_MODE = 0o666 & ~_umask()
-
-
-@contextlib.contextmanager
 def _atomic_open(path, binary=False):
-    """Open a temporary file beside ``path``; move it onto ``path`` on success.
-
-    On any exception the temporary file is removed and ``path`` is untouched.
-    """
-    path = Path(path)
-    folder = path.parent
-    if not folder.is_dir():
-        raise RigError(
-            f"{path}: the folder {folder} does not exist; create it first or "
-            "choose another output path"
-        )
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        if binary:
-            f = os.fdopen(fd, "wb")
-        else:
-            f = os.fdopen(fd, "w", encoding="utf-8", newline="\n")
-        with f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, _FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    return atomic_open(path, "wb" if binary else "w", error=RigError)
 
 
 def _json_default(obj):

@@ -8,6 +8,7 @@ import numpy as np
 import casadi as ca
 
 from . import coerce_option
+from .. import interrupt
 from ..errors import SolverError
 from ..result import Result, Status
 
@@ -95,10 +96,12 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     t = time.perf_counter()
     multipliers = {}
     try:
-        sol = solver(
-            x0=x0, p=problem.p_value, lbx=problem.lbx, ubx=problem.ubx,
-            lbg=problem.lbg, ubg=problem.ubg, **warm,
-        )
+        # CasADi makes a Ctrl-C into a warning and an error status: watch() raises it again
+        with interrupt.watch():
+            sol = solver(
+                x0=x0, p=problem.p_value, lbx=problem.lbx, ubx=problem.ubx,
+                lbg=problem.lbg, ubg=problem.ubg, **warm,
+            )
         multipliers = {"lam_g": np.asarray(sol["lam_g"], dtype=float).ravel(),
                        "lam_x": np.asarray(sol["lam_x"], dtype=float).ravel()}
         stats = solver.stats()

@@ -48,6 +48,7 @@ import casadi as ca
 import numpy as np
 
 from . import coerce_option
+from .. import interrupt
 from ..errors import SolverError
 from ..result import Result, Status
 
@@ -582,12 +583,14 @@ def solve(problem, options=None, x0=None, algorithm=None):
         )
 
     state["t0"] = time.perf_counter()
-    try:
-        x = np.asarray(opt.optimize(x0), dtype=float).ravel()
-        code = int(opt.last_optimize_result())
-    except Exception as exc:  # noqa: BLE001 - keep the best point, report
-        x, code = x0.copy(), -1
-        state["error"] = state["error"] or f"{type(exc).__name__}: {exc or 'no message'}"
+    # nlopt makes a Ctrl-C in a callback into a SystemError: watch() raises it again
+    with interrupt.watch():
+        try:
+            x = np.asarray(opt.optimize(x0), dtype=float).ravel()
+            code = int(opt.last_optimize_result())
+        except Exception as exc:  # noqa: BLE001 - keep the best point, report
+            x, code = x0.copy(), -1
+            state["error"] = state["error"] or f"{type(exc).__name__}: {exc or 'no message'}"
     seconds = time.perf_counter() - state["t0"]
 
     native = _CODE_NAMES.get(code, str(code))

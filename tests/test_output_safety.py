@@ -1,0 +1,275 @@
+"""Issue 10, points 1-2: no user file lost, every output path checked before the work.
+
+Every refusal exits 2 with a message naming the path, before any stage runs
+(``hsis_nlp.pipeline.skin`` and the back-ends are replaced by a function that
+fails the test), and writes nothing.
+"""
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from hsis_nlp.cli import main
+from hsis_nlp.synthetic import make_animation, write_animation
+
+RECORD = ".hsis-written.json"  # hsis_nlp.output.RECORD (imported in the tests: fails alone)
+PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
+
+
+@pytest.fixture
+def anim_files(tmp_path):
+    anim = make_animation(n_handles=3, n_poses=4, shape="tube", resolution=8, seed=1)
+    return write_animation(tmp_path / "anim", anim)
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Fail the test if a stage or a solve starts."""
+    import hsis_nlp.backends as backends
+    import hsis_nlp.pipeline as pipeline
+
+    def boom(*a, **k):
+        raise AssertionError("the work started before the output paths were checked")
+
+    monkeypatch.setattr(pipeline, "skin", boom)
+    monkeypatch.setattr(backends, "solve", boom)
+
+
+def _tree(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(Path(folder).rglob("*"))
+            if p.is_file()}
+
+
+def _skin(paths, out, *extra):
+    return main(["skin", str(paths.rest), str(Path(paths.rest).parent / "poses"), "-H", "3",
+                 "-o", str(out), "-q", "--mves-time-limit", "20", *extra])
+
+
+# ---------------------------------------------------------------------------
+# point 1: data loss
+
+
+def test_write_poses_never_deletes_the_input_poses(tmp_path, capsys):
+    """The issue's case: -o proj --write-poses with the input poses in proj/poses."""
+    anim = make_animation(n_handles=3, n_poses=4, shape="tube", resolution=8, seed=1)
+    proj = tmp_path / "proj"
+    paths = write_animation(proj, anim)
+    (proj / "poses" / "NOTES.txt").write_text("notes\n")
+    before = _tree(proj)
+    code = main(["skin", str(paths.rest), str(proj / "poses"), "-H", "3", "-o", str(proj),
+                 "-q", "--write-poses"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "input folder is never an output folder" in err and str(proj) in err
+    assert _tree(proj) == before  # nothing deleted, nothing written
+
+
+def test_write_poses_keeps_a_users_file_in_out_poses(anim_files, tmp_path, capsys):
+    out = tmp_path / "out"
+    (out / "poses").mkdir(parents=True)
+    (out / "poses" / "NOTES.txt").write_text("mine\n")
+    assert _skin(anim_files, out, "--write-poses") == 0
+    assert (out / "poses" / "NOTES.txt").read_text() == "mine\n"
+    assert len(list((out / "poses").glob("*.obj"))) == 4
+    # a second run replaces hsis's own files (the record lists them)
+    assert _skin(anim_files, out, "--write-poses") == 0
+    rec = json.loads((out / RECORD).read_text())["files"]
+    assert {"rig.npz", "report.json", "poses/0001.obj"} <= set(rec)
+    assert "poses/NOTES.txt" not in rec
+
+
+def test_a_users_file_of_an_output_name_is_refused(anim_files, tmp_path, capsys, no_work):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "rig.npz").write_bytes(b"my own rig")
+    assert _skin(anim_files, out) == 2
+    err = capsys.readouterr().err
+    assert "rig.npz already exists and was not written by hsis" in err
+    assert (out / "rig.npz").read_bytes() == b"my own rig"
+    assert sorted(p.name for p in out.iterdir()) == ["rig.npz"]
+
+
+def test_a_file_hsis_wrote_but_the_user_changed_is_refused(anim_files, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert _skin(anim_files, out) == 0
+    (out / "report.json").write_text("edited by hand\n")
+    assert _skin(anim_files, out) == 2
+    assert "report.json already exists" in capsys.readouterr().err
+    assert (out / "report.json").read_text() == "edited by hand\n"
+
+
+def test_compare_out_keeps_a_users_table(tmp_path, capsys, no_work):
+    out = tmp_path / "cmp"
+    out.mkdir()
+    (out / "table.md").write_text("mine\n")
+    code = main(["compare", str(PROBLEMS / "tube-h3-weights.json"), "--solvers", "ipopt",
+                 "--out", str(out), "--no-plots"])
+    assert code == 2
+    assert "table.md already exists" in capsys.readouterr().err
+    assert (out / "table.md").read_text() == "mine\n"
+
+
+def test_solve_out_keeps_a_users_file(tmp_path, capsys, no_work):
+    target = tmp_path / "result.json"
+    target.write_text("{}\n")
+    code = main(["solve", str(PROBLEMS / "tube-h3-weights.json"), "--out", str(target)])
+    assert code == 2
+    assert "result.json already exists" in capsys.readouterr().err
+    assert target.read_text() == "{}\n"
+
+
+def test_save_problems_keeps_a_users_file(anim_files, tmp_path, capsys, no_work):
+    pdir = tmp_path / "probs"
+    pdir.mkdir()
+    (pdir / "closest_flat-H_3.json").write_text("mine\n")
+    assert _skin(anim_files, tmp_path / "out", "--save-problems", str(pdir)) == 2
+    assert "closest_flat-H_3.json already exists" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_save_problems_names_are_the_ones_checked(anim_files, tmp_path, capsys):
+    """The names checked before the work are the names written (a rerun replaces them)."""
+    pdir = tmp_path / "probs"
+    assert _skin(anim_files, tmp_path / "out", "--save-problems", str(pdir)) == 0
+    written = sorted(p.name for p in pdir.iterdir() if p.name != RECORD)
+    rec = json.loads((pdir / RECORD).read_text())["files"]
+    assert sorted(rec) == written and len(written) == 6
+    assert _skin(anim_files, tmp_path / "out", "--save-problems", str(pdir)) == 0
+
+
+# ---------------------------------------------------------------------------
+# point 2: every output path is checked before the first stage
+
+
+def test_out_naming_a_file(anim_files, tmp_path, capsys, no_work):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert _skin(anim_files, f) == 2
+    err = capsys.readouterr().err
+    assert f"-o {f}: is a file, not a folder" in err and "Traceback" not in err
+    assert f.read_text() == "x"
+
+
+def test_out_under_proc(anim_files, capsys, no_work):
+    assert _skin(anim_files, "/proc/hsis-out") == 2
+    err = capsys.readouterr().err
+    assert "-o /proc/hsis-out: cannot write in /proc" in err
+
+
+def test_out_under_a_file(anim_files, tmp_path, capsys, no_work):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert _skin(anim_files, f / "sub") == 2
+    assert "is a file, so the folder cannot be made" in capsys.readouterr().err
+
+
+def test_save_problems_naming_a_file(anim_files, tmp_path, capsys, no_work):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert _skin(anim_files, tmp_path / "out", "--save-problems", str(f)) == 2
+    assert f"--save-problems {f}: is a file" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_solve_out_naming_a_folder(tmp_path, capsys, no_work):
+    assert main(["solve", str(PROBLEMS / "tube-h3-weights.json"), "--out", str(tmp_path)]) == 2
+    assert f"--out {tmp_path}: is a folder; give a file name" in capsys.readouterr().err
+
+
+def test_compare_out_naming_a_file(tmp_path, capsys, no_work):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    code = main(["compare", str(PROBLEMS / "tube-h3-weights.json"), "--solvers", "ipopt",
+                 "--out", str(f)])
+    assert code == 2
+    assert f"--out {f}: is a file, not a folder" in capsys.readouterr().err
+
+
+def test_compare_out_into_the_problems_folder(tmp_path, capsys, no_work):
+    import shutil
+
+    for ext in (".json", ".npz"):
+        shutil.copy(PROBLEMS / f"tube-h3-weights{ext}", tmp_path)
+    code = main(["compare", str(tmp_path / "tube-h3-weights.json"), "--solvers", "ipopt",
+                 "--out", str(tmp_path), "--no-plots"])
+    assert code == 2
+    assert "input folder is never an output folder" in capsys.readouterr().err
+
+
+def test_hsis_cache_naming_a_file(tmp_path, capsys, monkeypatch, no_work):
+    f = tmp_path / "cachefile"
+    f.write_text("x")
+    monkeypatch.setenv("HSIS_CACHE", str(f))
+    recipe = tmp_path / "r.json"
+    recipe.write_text(json.dumps({"format": "hsis_nlp.recipe", "format_version": 1,
+                                  "stage": "closest_flat", "dataset": "cat-poses",
+                                  "n_handles": 4}))
+    assert main(["solve", str(recipe)]) == 2
+    err = capsys.readouterr().err
+    assert "HSIS_CACHE" in err and str(f) in err and "is a file" in err
+
+
+# ---------------------------------------------------------------------------
+# the module itself
+
+
+def test_batch_writes_all_or_nothing(tmp_path):
+    from hsis_nlp.output import RECORD, OutputDir
+
+    out = OutputDir(tmp_path / "o")
+    with pytest.raises(KeyboardInterrupt):
+        with out.batch() as b:
+            b.write_text("a.txt", "a")
+            b.write_bytes("sub/b.bin", b"b")
+            raise KeyboardInterrupt
+    assert not (tmp_path / "o" / "a.txt").exists()
+    assert [p for p in (tmp_path / "o").rglob("*") if p.is_file()] == []
+    with out.batch() as b:
+        b.write_text("a.txt", "a")
+        b.write_bytes("sub/b.bin", b"b")
+    assert (tmp_path / "o" / "a.txt").read_text() == "a" and out.owns("sub/b.bin")
+    assert sorted(p.name for p in (tmp_path / "o").rglob("*")) == [RECORD, "a.txt", "b.bin",
+                                                                     "sub"]
+
+
+def test_stale_files_hsis_wrote_are_replaced_not_the_users(tmp_path):
+    from hsis_nlp.output import OutputDir
+
+    out = OutputDir(tmp_path)
+    with out.batch() as b:
+        for n in ("1", "2", "3"):
+            b.write_text(f"poses/{n}.obj", n)
+    (tmp_path / "poses" / "mine.obj").write_text("user")
+    with out.batch(replace_stale=["poses"]) as b:
+        b.write_text("poses/1.obj", "new")
+    assert sorted(p.name for p in (tmp_path / "poses").iterdir()) == ["1.obj", "mine.obj"]
+
+
+def test_atomic_open_leaves_nothing_on_error(tmp_path):
+    from hsis_nlp.output import atomic_open
+
+    target = tmp_path / "f.txt"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_open(target) as f:
+            f.write("half")
+            raise RuntimeError
+    assert target.read_text() == "old" and os.listdir(tmp_path) == ["f.txt"]
+
+
+def test_check_output_file_allows_its_own_file(tmp_path):
+    from hsis_nlp.errors import OutputError
+    from hsis_nlp.output import RECORD, check_output_file, write_output_file
+
+    assert RECORD == ".hsis-written.json"
+
+    p = tmp_path / "r.json"
+    write_output_file(p, "1")
+    check_output_file(p)  # hsis wrote it: may be replaced
+    write_output_file(p, "2")
+    assert p.read_text() == "2"
+    p.write_text("user")
+    with pytest.raises(OutputError, match="not written by hsis"):
+        check_output_file(p)
