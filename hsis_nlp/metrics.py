@@ -31,6 +31,7 @@ import math
 import numpy as np
 
 from .errors import MeshError, RigError
+from .normalised import normalisation
 from .rig import Rig
 
 #: scale of E_RMS and max_distance: thousandths of half the rest bbox diagonal
@@ -100,10 +101,10 @@ def normalise(rest, poses):
     """
     rest = _as_points("rest", rest)
     poses = _as_poses("poses", poses, rest.shape[0])
-    s = 0.5 * np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))
+    c, s = normalisation(rest)
     if not s > 0:
         raise MeshError("rest: all rest vertices coincide (zero bounding box); cannot normalise")
-    hat = (poses - rest.mean(axis=0)) / s
+    hat = (poses - c) / s
     return hat - hat.mean(axis=1, keepdims=True)
 
 

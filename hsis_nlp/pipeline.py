@@ -4,29 +4,48 @@ files -> mesh -> Stage 1 (per-vertex transforms) -> Stage 2 (closest flat,
 a CasADi NLP) -> Stage 3 (MVES, a CasADi NLP on a growing working set: the
 barrier back-end grows it, IPOPT solves the final round) -> Stage 4
 (weights QP) -> Stage 5 (refinement) -> Rig.
-All stages work in normalised coordinates (rest centroid at the origin,
-half the rest bounding-box diagonal = 1); the Rig is returned in the
-input's units.
+All stages work in normalised coordinates (:mod:`hsis_nlp.normalised`:
+rest centroid at the origin, half the rest bounding-box diagonal = 1); the
+Rig is returned in the input's units.
+
+Every stage is one function of :data:`STAGES`, called in order::
+
+    value, entry = stage(values, options, log)
+
+``values`` maps the names of the stages run so far to their values
+(``values["inputs"]`` is the :class:`SkinInputs`), ``options`` is the
+:class:`SkinOptions`, ``log`` the :class:`StageLog` (progress lines,
+warnings, problems solved). ``entry`` is the stage's dict in
+``report["stages"]`` (None: the stage did nothing and has none); the runner
+adds its ``seconds``. A stage that makes an LBS estimate returns an
+:class:`LbsFit`; the rig is made from the last one. To add a stage, write
+the function and put it in :data:`STAGES` (and a field in
+:class:`SkinOptions` for each option it takes).
 """
 
+import dataclasses
+import difflib
 import platform
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import __version__
 from .backends import solve
-from .bilinear import flat_coordinates, orthonormal_gauge, reconstruct, vertex_matrices
+from .bilinear import flat_coordinates, orthonormal_gauge, vertex_matrices
 from .errors import HsisError
-from .result import Status
 from .metrics import evaluate
 from .mesh import one_ring
+from .normalised import normalisation, transforms_to_input_units
+from .result import Status
 from .rig import Rig
-from .stages.closest_flat import closest_flat_problem, pca_flat
+from .stages.closest_flat import closest_flat_problem, initial_flat
 from .stages.mves import enclosing_simplex
 from .stages.per_vertex import homogeneous, per_vertex_transforms, stacked_positions
-from .stages.refine import refine as refine_stage
+from .stages.refine import refine as refine_fit
 from .stages.weights import solve_weights
+from .threads import limited_threads
 
 #: default solver options of each stage (merged under the user's)
 FLAT_DEFAULTS = {
@@ -67,25 +86,6 @@ MVES_ROUNDS = ("barrier", "ipopt")
 #: defaults of skin() that the command line shows too
 REFINE_TOL = 1e-3
 MVES_TIME_LIMIT = 180.0
-
-
-def normalisation(rest):
-    """Centre and scale of the normalised coordinates.
-
-    Parameters
-    ----------
-    rest : (N, 3) float array
-
-    Returns
-    -------
-    centre : (3,) float array
-        Rest centroid.
-    scale : float
-        Half the rest bounding-box diagonal.
-    """
-    centre = rest.mean(axis=0)
-    scale = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0)) / 2)
-    return centre, scale
 
 
 def check_inputs(rest, poses, faces, handles):
@@ -134,27 +134,320 @@ def check_inputs(rest, poses, faces, handles):
     return rest, poses, faces.astype(np.int64), H
 
 
-def _denormalise(transforms_n, centre, scale):
-    """Transforms of normalised coordinates -> transforms of the input's units.
 
-    With ``v_n = (v - c)/s`` and ``y = s y_n + c``: ``T = [A | s t + c - A c]``.
+
+@dataclass
+class SkinOptions:
+    """The options of :func:`skin` (see its docstring), one field each."""
+
+    handles: int = 10
+    refine: bool = True
+    flat_solver: str = "alternating"
+    flat_options: dict = None
+    mves_options: dict = None
+    outlier_fraction: float = 0.0
+    refine_tol: float = REFINE_TOL
+    refine_max_iter: int = 50
+    seed: int = 0
+    mves_time_limit: float = MVES_TIME_LIMIT
+    mves_rounds: str = "barrier"
+
+
+def skin_options(**given):
+    """A :class:`SkinOptions` of keyword arguments; an unknown name is refused with the closest.
+
+    Raises
+    ------
+    HsisError
+        An option :class:`SkinOptions` does not have, or an ``mves_rounds``
+        that is not one of :data:`MVES_ROUNDS`.
     """
-    A = transforms_n[..., :3]
-    t = transforms_n[..., 3]
-    t_out = scale * t + centre - np.einsum("phrc,c->phr", A, centre)
-    return np.concatenate([A, t_out[..., None]], axis=-1)
+    names = [f.name for f in dataclasses.fields(SkinOptions)]
+    for key in given:
+        if key not in names:
+            close = difflib.get_close_matches(key, names, n=1)
+            raise HsisError(f"skin: unknown option {key!r}"
+                            + (f"; did you mean {close[0]!r}?" if close else "")
+                            + f" (options: {', '.join(names)})")
+    opts = SkinOptions(**given)
+    if opts.mves_rounds not in MVES_ROUNDS:
+        raise HsisError(f"mves_rounds: expected one of {', '.join(MVES_ROUNDS)}, "
+                        f"got {opts.mves_rounds!r}")
+    return opts
 
 
-def _transforms(X, P):
-    """Handle matrix (12P, H) -> (P, H, 3, 4) transforms."""
-    H = X.shape[1]
-    return X.T.reshape(H, P, 3, 4).transpose(1, 0, 2, 3)
+def flat_options(options):
+    """The closest flat's back-end options: :data:`FLAT_DEFAULTS` under the user's."""
+    base = options.flat_solver.partition(":")[0]
+    return {**FLAT_DEFAULTS.get(base, {}), **(options.flat_options or {})}
 
 
-def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
-         flat_options=None, mves_options=None, outlier_fraction=0.0, refine_tol=REFINE_TOL,
-         refine_max_iter=50, seed=0, progress=None, problems_out=None, blas_threads=1,
-         mves_time_limit=MVES_TIME_LIMIT, mves_rounds="barrier"):
+@dataclass
+class SkinInputs:
+    """The checked animation, in the input's units and in normalised coordinates.
+
+    Attributes
+    ----------
+    rest : (N, 3) float array
+    poses : (P, N, 3) float array
+    faces : (F, 3) int array
+    H : int
+    centre : (3,) float array
+    scale : float
+        The normalisation (:func:`hsis_nlp.normalised.normalisation`).
+    rest_n : (N, 3) float array
+    poses_n : (P, N, 3) float array
+    vb : (N, 4) float array
+        Homogeneous normalised rest positions.
+    Y : (N, 3P) float array
+        Stacked normalised deformed positions.
+    """
+
+    rest: np.ndarray
+    poses: np.ndarray
+    faces: np.ndarray
+    H: int
+    centre: np.ndarray
+    scale: float
+    rest_n: np.ndarray
+    poses_n: np.ndarray
+    vb: np.ndarray
+    Y: np.ndarray
+
+    @classmethod
+    def of(cls, rest, poses, faces, handles):
+        """Check the arrays (:func:`check_inputs`) and normalise them."""
+        rest, poses, faces, H = check_inputs(rest, poses, faces, handles)
+        centre, scale = normalisation(rest)
+        rest_n = (rest - centre) / scale
+        poses_n = (poses - centre) / scale
+        return cls(rest, poses, faces, H, centre, scale, rest_n, poses_n,
+                   homogeneous(rest_n), stacked_positions(poses_n))
+
+    def e_rms(self, energy):
+        """The E_RMS-like number of a squared residual ``energy`` (progress lines)."""
+        return 1000 * np.sqrt(energy / self.Y.size)
+
+
+@dataclass
+class LbsFit:
+    """An LBS estimate in normalised coordinates.
+
+    Attributes
+    ----------
+    X : (12P, H) float array
+        Handle matrix: column h stacks handle h's 3x4 transforms of every pose.
+    w : (N, H) float array
+        Weights.
+    """
+
+    X: np.ndarray
+    w: np.ndarray
+
+
+class StageLog:
+    """What the stages tell the user and the report besides their values.
+
+    Parameters
+    ----------
+    progress : callable, optional
+        ``progress(stage, message)``.
+    problems : list, optional
+        If a list, the stage Problems solved are appended to it.
+    """
+
+    def __init__(self, progress=None, problems=None):
+        self.say = progress or (lambda stage, message: None)
+        self.warnings = []
+        self.problems = problems
+
+    def warn(self, stage, message):
+        """A warning: into ``report["warnings"]`` and to the progress lines."""
+        self.warnings.append(message)
+        self.say(stage, message)
+
+    def keep_problem(self, make):
+        """Append ``make()`` to the problems solved, when they are kept."""
+        if self.problems is not None:
+            self.problems.append(make())
+
+
+def last_fit(values):
+    """The last :class:`LbsFit` among the stage values (stage order)."""
+    fits = [v for v in values.values() if isinstance(v, LbsFit)]
+    if not fits:
+        raise HsisError("skin: no stage made an LBS estimate")  # pragma: no cover
+    return fits[-1]
+
+
+# ---------------------------------------------------------------------------
+# the stages: (values, options, log) -> (value, report entry)
+
+
+def per_vertex_stage(values, options, log):
+    """Stage 1: per-vertex transformations over each one-ring."""
+    inp = values["inputs"]
+    N = inp.rest.shape[0]
+    adj = one_ring(inp.faces, N)
+    pv = per_vertex_transforms(inp.rest_n, inp.poses_n, adj, faces=inp.faces)
+    log.say("per-vertex", f"{N} vertices, {int(pv.degenerate.sum())} degenerate rings enlarged")
+    return pv, {
+        "degenerate_vertices": int(pv.degenerate.sum()),
+        "normal_augmented_vertices": int(pv.augmented.sum()),
+        "median_ring_residual": float(np.median(pv.residual)),
+    }
+
+
+def closest_flat_stage(values, options, log):
+    """Stage 2: the closest (H-1)-flat from the weighted-PCA start; returns its W (12P, H)."""
+    inp = values["inputs"]
+    flat = closest_flat_problem(inp.rest_n, inp.poses_n, inp.H,
+                                initial_flat(values["per_vertex"], inp.H))
+    base = options.flat_solver.partition(":")[0]
+    fopts = flat_options(options)
+    if base == "alternating":
+        def cb(it, E):
+            if it % 25 == 0:
+                log.say("closest flat", f"sweep {it}: E_RMS ~ {inp.e_rms(E):.4f}")
+        res = solve(flat, options.flat_solver, fopts, callback=cb)
+    else:
+        log.say("closest flat", f"{options.flat_solver} on {flat.n} variables ...")
+        res = solve(flat, options.flat_solver, fopts)
+    if base == "alternating" and res.status is Status.ITERATION_LIMIT:
+        # the sweep budget is the designed stop of ALS (it has no optimality test):
+        # say how fast E was still falling, so that the user can judge more sweeps
+        h = [e for _, e in res.history[-6:]]
+        rate = (h[0] - h[-1]) / max(h[0], 1e-300) / max(len(h) - 1, 1) if len(h) > 1 else 0.0
+        log.say("closest flat", f"sweep budget used ({res.message}); E was still falling by "
+                f"{rate:.1e} per sweep: --flat-option max_iter=N for more")
+    elif not res.ok:
+        log.warn("closest flat", f"closest flat: {res.solver} stopped with status "
+                 f"{res.status.value} ({res.message}); continuing from its best point")
+    x_flat = res.x if np.isfinite(res.objective) else flat.x0
+    # the chart's gauge can be ill-conditioned far from its centre: the stages below
+    # work in an orthonormal basis of the same flat
+    W = orthonormal_gauge(flat.chart.to_W(x_flat))[0]
+    fm = flat.stage_metrics(x_flat)
+    entry = {"initial_objective": flat.evaluate(flat.x0), **res.summary(), "e_rms": fm["e_rms"]}
+    entry.pop("seconds", None)  # the solver's; the stage's is added by the runner
+    log.say("closest flat", f"{res.status.value} after {res.iterations} iterations, "
+            f"flat E_RMS {fm['e_rms']:.4f} (lower bound)")
+    log.keep_problem(lambda: flat)
+    return W, entry
+
+
+def mves_stage(values, options, log):
+    """Stage 3: the minimum-volume simplex enclosing the flat coordinates; an LbsFit."""
+    inp = values["inputs"]
+    W = values["closest_flat"]
+    H = inp.H
+    z, _ = flat_coordinates(W, inp.vb, inp.Y)
+    solves = []  # every solve of every round, both back-ends
+    limit = options.mves_time_limit
+    deadline = None if limit is None else time.perf_counter() + limit
+    simplex = enclosing_simplex(
+        z, lambda prob, x0, loose, lam_g0: _mves_round(prob, x0, loose, lam_g0,
+                                                       options.mves_rounds, options.mves_options,
+                                                       solves, deadline),
+        outlier_fraction=options.outlier_fraction, seed=options.seed, max_time=limit,
+        progress=lambda m: log.say("mves", m),
+    )
+    if not simplex.complete:
+        log.warn("mves", f"mves: {simplex.message}")
+    last = simplex.results[-1]
+    # the last solve is the strict final one only when every point was enclosed; after the
+    # time limit it is a capped growing round, and the time-limit warning says it all
+    if simplex.complete and not last.ok:
+        log.warn("mves", f"mves: ipopt stopped with status {last.status.value} ({last.message})")
+    S = np.column_stack([np.ones(H), simplex.corners])  # (H, H): [1, s_h]
+    entry = {
+        "rounds": len(simplex.results),
+        "complete": bool(simplex.complete),
+        "message": simplex.message,
+        "working_set": int(simplex.working_set.size),
+        "excluded": int(simplex.excluded.size),
+        "status": last.status.value,
+        "round_solver": options.mves_rounds,
+        "iterations": int(sum(r.iterations for r in solves)),
+        "ipopt_solves": sum(r.solver == "ipopt" for r in solves),
+        "ipopt_iterations": int(sum(r.iterations for r in solves if r.solver == "ipopt")),
+        "barrier_iterations": int(sum(r.iterations for r in solves if r.solver == "barrier")),
+        "log_volume": float(-np.linalg.slogdet(simplex.A)[1]),
+        "min_barycentric": float(simplex.weights.min()),
+    }
+
+    def problem():
+        from .stages.mves import mves_problem
+        return mves_problem(z)
+    log.keep_problem(problem)
+    return LbsFit(W @ S.T, simplex.weights), entry
+
+
+def weights_stage(values, options, log):
+    """Stage 4: the least-squares weights on the simplex for the handles found."""
+    inp = values["inputs"]
+    fit = last_fit(values)
+    G = vertex_matrices(fit.X, inp.vb)
+    w, sweeps, conv = solve_weights(G, inp.Y, w0=fit.w)
+    E4 = float(((np.einsum("nrh,nh->nr", G, w) - inp.Y) ** 2).sum())
+    del G  # (N, 3P, H): the largest array of the stage; refine makes its own
+    log.say("weights", f"{sweeps} active-set sweeps, E_RMS ~ {inp.e_rms(E4):.4f}")
+
+    def problem():
+        from .stages.weights import weights_problem
+        return weights_problem(inp.rest_n, inp.poses_n, fit.X, w0=fit.w)
+    log.keep_problem(problem)
+    return LbsFit(fit.X, w), {"sweeps": int(sweeps), "converged": bool(conv.all()),
+                              "energy": E4}
+
+
+def refine_stage(values, options, log):
+    """Stage 5: alternating refinement of handles and weights (skipped with ``refine=False``)."""
+    if not options.refine:
+        return None, None
+    inp = values["inputs"]
+    fit = last_fit(values)
+    X, w, hist = refine_fit(
+        inp.vb, inp.Y, fit.X, fit.w, tol=options.refine_tol, max_iter=options.refine_max_iter,
+        progress=lambda it, E: log.say("refine", f"iteration {it}: E_RMS ~ "
+                                       f"{inp.e_rms(E):.4f}") if it % 5 == 0 else None,
+    )
+    return LbsFit(X, w), {"iterations": len(hist) - 1, "initial_energy": hist[0],
+                          "energy": hist[-1]}
+
+
+#: the stages of :func:`skin`, in order: (name in the report, function)
+STAGES = (
+    ("per_vertex", per_vertex_stage),
+    ("closest_flat", closest_flat_stage),
+    ("mves", mves_stage),
+    ("weights", weights_stage),
+    ("refine", refine_stage),
+)
+
+
+def run_stages(inputs, options, log, stages=STAGES):
+    """Run ``stages`` in order; their values and report entries (with each stage's seconds).
+
+    Returns
+    -------
+    values : dict
+        ``"inputs"`` and each stage's value, by name, in order.
+    entries : dict
+        Each stage's report entry (stages that returned None have none).
+    """
+    values, entries = {"inputs": inputs}, {}
+    for name, stage in stages:
+        t = time.perf_counter()
+        value, entry = stage(values, options, log)
+        values[name] = value
+        if entry is not None:
+            entries[name] = {**entry, "seconds": time.perf_counter() - t}
+    return values, entries
+
+
+def skin(rest, poses, faces, handles=10, *, progress=None, problems_out=None, blas_threads=1,
+         **options):
     """Inverse LBS: recover a rig with ``handles`` affine handles from an animation.
 
     Parameters
@@ -167,36 +460,43 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         Triangles of the rest mesh (for the one-ring).
     handles : int
         Number of handles H.
-    refine : bool
-        Run Stage 5 (alternating refinement); False gives the plain HSIS pipeline.
-    flat_solver : str
-        Back-end of the closest-flat NLP: ``"alternating"`` (default, chosen by
-        measurement) or ``"ipopt"`` / ``"nlopt:..."``.
-    flat_options, mves_options : dict, optional
-        Options of those back-ends.
-    outlier_fraction : float
-        Robust MVES: fraction of points discarded before enclosing (0 = hard).
-    refine_tol, refine_max_iter : float, int
-        Stopping rule of Stage 5.
-    seed : int
-        Seed of the MVES working-set directions (the result is deterministic).
     progress : callable, optional
         ``progress(stage, message)``.
     problems_out : list, optional
         If a list, the stage Problems solved are appended to it (for saving).
-    mves_time_limit : float or None
-        Seconds after which the MVES starts no new working-set round; points
-        still outside are then enclosed by enlarging the simplex (exact
-        weights, not the minimum volume; reported as a warning).
-    mves_rounds : str
-        Solver of the MVES rounds that grow the working set: ``"barrier"``
-        (default; the structured barrier back-end, then IPOPT finishes each
-        final round from its point) or ``"ipopt"`` (IPOPT throughout, loose
-        while growing). Either way the last solve is IPOPT's.
     blas_threads : int or None
-        BLAS threads while skinning. The products here are small and many:
-        measured on cat-poses (2 cores, shared), one thread ran the flat
-        stage 5x faster than OpenBLAS's default. None leaves BLAS alone.
+        BLAS threads while skinning (:func:`hsis_nlp.threads.limited_threads`;
+        one by default: the products here are small and many, see TUNING.md).
+        None leaves BLAS alone.
+    **options
+        The fields of :class:`SkinOptions`:
+
+        refine : bool
+            Run Stage 5 (alternating refinement); False gives the plain HSIS
+            pipeline.
+        flat_solver : str
+            Back-end of the closest-flat NLP: ``"alternating"`` (default,
+            chosen by measurement) or ``"ipopt"`` / ``"nlopt:..."``.
+        flat_options, mves_options : dict, optional
+            Options of those back-ends.
+        outlier_fraction : float
+            Robust MVES: fraction of points discarded before enclosing (0 =
+            hard).
+        refine_tol, refine_max_iter : float, int
+            Stopping rule of Stage 5.
+        seed : int
+            Seed of the MVES working-set directions (the result is
+            deterministic).
+        mves_time_limit : float or None
+            Seconds after which the MVES starts no new working-set round;
+            points still outside are then enclosed by enlarging the simplex
+            (exact weights, not the minimum volume; reported as a warning).
+        mves_rounds : str
+            Solver of the MVES rounds that grow the working set:
+            ``"barrier"`` (default; the structured barrier back-end, then
+            IPOPT finishes each final round from its point) or ``"ipopt"``
+            (IPOPT throughout, loose while growing). Either way the last
+            solve is IPOPT's.
 
     Returns
     -------
@@ -206,181 +506,57 @@ def skin(rest, poses, faces, handles=10, refine=True, flat_solver="alternating",
         JSON-ready: per-stage seconds, objectives, solver statuses, E_RMS, max
         error, flat lower bound, compression ratio, options and versions.
     """
-    if blas_threads is not None:
-        from .threads import limited_threads
+    opts = skin_options(handles=handles, **options)
+    with limited_threads(blas_threads):
+        t_all = time.perf_counter()
+        inputs = SkinInputs.of(rest, poses, faces, opts.handles)
+        log = StageLog(progress, problems_out)
+        values, entries = run_stages(inputs, opts, log)
+        fit = last_fit(values)
+        P = inputs.poses.shape[0]
+        transforms = transforms_to_input_units(_transforms(fit.X, P), inputs.centre,
+                                               inputs.scale)
+        rig = Rig(fit.w, transforms, metadata={
+            "method": "hsis_nlp", "version": __version__, "handles": inputs.H,
+            "refine": bool(opts.refine),
+        })
+        ev = evaluate(inputs.rest, inputs.poses, rig)
+        return rig, _report(inputs, opts, entries, log, ev, time.perf_counter() - t_all)
 
-        with limited_threads(blas_threads):
-            return skin(rest, poses, faces, handles, refine, flat_solver, flat_options,
-                        mves_options, outlier_fraction, refine_tol, refine_max_iter, seed,
-                        progress, problems_out, blas_threads=None,
-                        mves_time_limit=mves_time_limit, mves_rounds=mves_rounds)
-    say = progress or (lambda stage, msg: None)
-    if mves_rounds not in MVES_ROUNDS:
-        raise HsisError(f"mves_rounds: expected one of {', '.join(MVES_ROUNDS)}, "
-                        f"got {mves_rounds!r}")
-    t_all = time.perf_counter()
-    rest, poses, faces, H = check_inputs(rest, poses, faces, handles)
-    P, N, _ = poses.shape
-    centre, scale = normalisation(rest)
-    rest_n = (rest - centre) / scale
-    poses_n = (poses - centre) / scale
-    vb = homogeneous(rest_n)
-    Y = stacked_positions(poses_n)
-    report = {"n_vertices": N, "n_poses": P, "n_handles": H, "stages": {}, "warnings": []}
-    st = report["stages"]
 
-    # Stage 1
-    t = time.perf_counter()
-    adj = one_ring(faces, N)
-    pv = per_vertex_transforms(rest_n, poses_n, adj, faces=faces)
-    st["per_vertex"] = {
-        "seconds": time.perf_counter() - t,
-        "degenerate_vertices": int(pv.degenerate.sum()),
-        "normal_augmented_vertices": int(pv.augmented.sum()),
-        "median_ring_residual": float(np.median(pv.residual)),
-    }
-    say("per-vertex", f"{N} vertices, {int(pv.degenerate.sum())} degenerate rings enlarged")
-
-    # Stage 2
-    t = time.perf_counter()
-    # weighted PCA: a vertex whose ring is fitted well counts more
-    conf = 1.0 / (pv.residual + 1e-3 * float(np.median(pv.residual)) + 1e-15)
-    W0 = pca_flat(pv.x, H, weights=conf)
-    flat = closest_flat_problem(rest_n, poses_n, H, W0)
-    base = flat_solver.partition(":")[0]
-    fopts = dict(FLAT_DEFAULTS.get(base, {}))
-    fopts.update(flat_options or {})
-    if base == "alternating":
-        def cb(it, E):
-            if it % 25 == 0:
-                say("closest flat", f"sweep {it}: E_RMS ~ {1000 * np.sqrt(E / Y.size):.4f}")
-        from .backends import alternating
-        res = alternating.solve(flat, fopts, callback=cb)
-    else:
-        say("closest flat", f"{flat_solver} on {flat.n} variables ...")
-        res = solve(flat, flat_solver, fopts)
-    if base == "alternating" and res.status is Status.ITERATION_LIMIT:
-        # the sweep budget is the designed stop of ALS (it has no optimality test):
-        # say how fast E was still falling, so that the user can judge more sweeps
-        h = [e for _, e in res.history[-6:]]
-        rate = (h[0] - h[-1]) / max(h[0], 1e-300) / max(len(h) - 1, 1) if len(h) > 1 else 0.0
-        say("closest flat", f"sweep budget used ({res.message}); E was still falling by "
-            f"{rate:.1e} per sweep: --flat-option max_iter=N for more")
-    elif not res.ok:
-        msg = (f"closest flat: {res.solver} stopped with status {res.status.value} "
-               f"({res.message}); continuing from its best point")
-        report["warnings"].append(msg)
-        say("closest flat", msg)
-    x_flat = res.x if np.isfinite(res.objective) else flat.x0
-    # the chart's gauge can be ill-conditioned far from its centre: the stages below
-    # work in an orthonormal basis of the same flat
-    W = orthonormal_gauge(flat.chart.to_W(x_flat))[0]
-    fm = flat.stage_metrics(x_flat)
-    st["closest_flat"] = {"seconds": time.perf_counter() - t, "initial_objective":
-                          flat.evaluate(flat.x0), **res.summary(), "e_rms": fm["e_rms"]}
-    st["closest_flat"].pop("seconds", None)
-    st["closest_flat"]["seconds"] = time.perf_counter() - t
-    report["flat_lower_bound_e_rms"] = fm["e_rms"]
-    say("closest flat", f"{res.status.value} after {res.iterations} iterations, "
-        f"flat E_RMS {fm['e_rms']:.4f} (lower bound)")
-    if problems_out is not None:
-        problems_out.append(flat)
-
-    # Stage 3
-    t = time.perf_counter()
-    z, _ = flat_coordinates(W, vb, Y)
-    mopts = dict(MVES_IPOPT)
-    mopts.update(mves_options or {})
-    solves = []  # every solve of every round, both back-ends
-    deadline = None if mves_time_limit is None else time.perf_counter() + mves_time_limit
-    simplex = enclosing_simplex(
-        z, lambda prob, x0, loose, lam_g0: _mves_round(prob, x0, loose, lam_g0, mves_rounds,
-                                                       mves_options, solves, deadline),
-        outlier_fraction=outlier_fraction, seed=seed, max_time=mves_time_limit,
-        progress=lambda m: say("mves", m),
-    )
-    if not simplex.complete:
-        msg = f"mves: {simplex.message}"
-        report["warnings"].append(msg)
-        say("mves", msg)
-    last = simplex.results[-1]
-    # the last solve is the strict final one only when every point was enclosed; after the
-    # time limit it is a capped growing round, and the time-limit warning says it all
-    if simplex.complete and not last.ok:
-        msg = f"mves: ipopt stopped with status {last.status.value} ({last.message})"
-        report["warnings"].append(msg)
-        say("mves", msg)
-    S = np.column_stack([np.ones(H), simplex.corners])  # (H, H): [1, s_h]
-    X = W @ S.T  # handle points (12P, H)
-    st["mves"] = {
-        "seconds": time.perf_counter() - t,
-        "rounds": len(simplex.results),
-        "complete": bool(simplex.complete),
-        "message": simplex.message,
-        "working_set": int(simplex.working_set.size),
-        "excluded": int(simplex.excluded.size),
-        "status": last.status.value,
-        "round_solver": mves_rounds,
-        "iterations": int(sum(r.iterations for r in solves)),
-        "ipopt_solves": sum(r.solver == "ipopt" for r in solves),
-        "ipopt_iterations": int(sum(r.iterations for r in solves if r.solver == "ipopt")),
-        "barrier_iterations": int(sum(r.iterations for r in solves if r.solver == "barrier")),
-        "log_volume": float(-np.linalg.slogdet(simplex.A)[1]),
-        "min_barycentric": float(simplex.weights.min()),
-    }
-    if problems_out is not None:
-        from .stages.mves import mves_problem
-        problems_out.append(mves_problem(z))
-
-    # Stage 4
-    t = time.perf_counter()
-    G = vertex_matrices(X, vb)
-    w, sweeps, conv = solve_weights(G, Y, w0=simplex.weights)
-    E4 = float(((np.einsum("nrh,nh->nr", G, w) - Y) ** 2).sum())
-    del G  # (N, 3P, H): 291 MB on horse-gallop H=30; refine makes its own
-    st["weights"] = {"seconds": time.perf_counter() - t, "sweeps": int(sweeps),
-                     "converged": bool(conv.all()), "energy": E4}
-    say("weights", f"{sweeps} active-set sweeps, E_RMS ~ {1000 * np.sqrt(E4 / Y.size):.4f}")
-    if problems_out is not None:
-        from .stages.weights import weights_problem
-        problems_out.append(weights_problem(rest_n, poses_n, X, w0=simplex.weights))
-
-    # Stage 5
-    if refine:
-        t = time.perf_counter()
-        X, w, hist = refine_stage(
-            vb, Y, X, w, tol=refine_tol, max_iter=refine_max_iter,
-            progress=lambda it, E: say("refine", f"iteration {it}: E_RMS ~ "
-                                       f"{1000 * np.sqrt(E / Y.size):.4f}") if it % 5 == 0 else None,
-        )
-        st["refine"] = {"seconds": time.perf_counter() - t, "iterations": len(hist) - 1,
-                        "initial_energy": hist[0], "energy": hist[-1]}
-
-    transforms = _denormalise(_transforms(X, P), centre, scale)
-    rig = Rig(w, transforms, metadata={
-        "method": "hsis_nlp", "version": __version__, "handles": H, "refine": bool(refine),
-    })
-    ev = evaluate(rest, poses, rig)
-    report.update({
+def _report(inputs, opts, entries, log, ev, seconds):
+    P, N, _ = inputs.poses.shape
+    return {
+        "n_vertices": N, "n_poses": P, "n_handles": inputs.H,
+        "stages": entries,
+        "warnings": log.warnings,
+        "flat_lower_bound_e_rms": entries["closest_flat"]["e_rms"],
         "e_rms": ev["e_rms"],
         "max_distance": ev["max_distance"],
         "kg_distortion": ev["kg_distortion"],
         "compression_ratio": ev["compression_ratio"],
         "weights_per_vertex": ev["weights_per_vertex"],
         "per_pose_e_rms": ev["per_pose"],
-        "seconds": time.perf_counter() - t_all,
+        "seconds": seconds,
         "options": {
-            "handles": H, "refine": bool(refine), "flat_solver": flat_solver,
-            "flat_options": fopts, "mves_options": mopts, "outlier_fraction": outlier_fraction,
-            "refine_tol": refine_tol, "refine_max_iter": refine_max_iter, "seed": seed,
-            "mves_time_limit": mves_time_limit, "mves_rounds": mves_rounds,
+            "handles": inputs.H, "refine": bool(opts.refine), "flat_solver": opts.flat_solver,
+            "flat_options": flat_options(opts),
+            "mves_options": {**MVES_IPOPT, **(opts.mves_options or {})},
+            "outlier_fraction": opts.outlier_fraction, "refine_tol": opts.refine_tol,
+            "refine_max_iter": opts.refine_max_iter, "seed": opts.seed,
+            "mves_time_limit": opts.mves_time_limit, "mves_rounds": opts.mves_rounds,
             "mves_barrier_options": ({"growing": MVES_BARRIER_LOOSE, "warm": MVES_BARRIER_WARM,
                                       "final": MVES_BARRIER_FINAL}
-                                     if mves_rounds == "barrier" else None),
+                                     if opts.mves_rounds == "barrier" else None),
         },
         "versions": _versions(),
-    })
-    return rig, report
+    }
+
+
+def _transforms(X, P):
+    """Handle matrix (12P, H) -> (P, H, 3, 4) transforms."""
+    H = X.shape[1]
+    return X.T.reshape(H, P, 3, 4).transpose(1, 0, 2, 3)
 
 
 def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=None):

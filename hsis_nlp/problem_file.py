@@ -45,6 +45,7 @@ import numpy as np
 
 from . import __version__
 from .errors import HsisError, ProblemError
+from .normalised import normalise_animation
 from .output import atomic_open, check_folder
 
 #: the manifest format this module writes (and the only one it reads)
@@ -509,28 +510,6 @@ def cache_dir():
     return base / "problems"
 
 
-def normalise_animation(rest, poses):
-    """Normalised coordinates of the stages: rest centroid at 0, half the bbox diagonal 1.
-
-    Parameters
-    ----------
-    rest : (N, 3) float array
-    poses : (P, N, 3) float array
-
-    Returns
-    -------
-    rest_n : (N, 3) float array
-    poses_n : (P, N, 3) float array
-    """
-    try:
-        from .pipeline import normalisation
-    except ImportError:  # pragma: no cover - the pipeline is optional here
-        def normalisation(r):
-            return r.mean(axis=0), float(np.linalg.norm(r.max(axis=0) - r.min(axis=0)) / 2)
-    centre, scale = normalisation(np.asarray(rest, dtype=float))
-    return (rest - centre) / scale, (np.asarray(poses, dtype=float) - centre) / scale
-
-
 def flat_problem_from_animation(rest, faces, poses, n_handles):
     """The closest-flat Problem of an animation, in normalised coordinates, PCA start.
 
@@ -550,15 +529,13 @@ def flat_problem_from_animation(rest, faces, poses, n_handles):
     Problem
     """
     from .mesh import one_ring
-    from .stages.closest_flat import closest_flat_problem, pca_flat
+    from .stages.closest_flat import closest_flat_problem, initial_flat
     from .stages.per_vertex import per_vertex_transforms
 
     rest_n, poses_n = normalise_animation(rest, poses)
     faces = np.asarray(faces)
     pv = per_vertex_transforms(rest_n, poses_n, one_ring(faces, rest_n.shape[0]), faces=faces)
-    conf = 1.0 / (pv.residual + 1e-3 * float(np.median(pv.residual)) + 1e-15)
-    W0 = pca_flat(pv.x, int(n_handles), weights=conf)
-    return closest_flat_problem(rest_n, poses_n, int(n_handles), W0)
+    return closest_flat_problem(rest_n, poses_n, int(n_handles), initial_flat(pv, n_handles))
 
 
 def _recipe_key(recipe, files):
@@ -571,8 +548,7 @@ def _recipe_key(recipe, files):
 
     here = Path(__file__).resolve().parent
     h.update(inspect.getsource(flat_problem_from_animation).encode())
-    h.update(inspect.getsource(normalise_animation).encode())
-    for src in ("stages/per_vertex.py", "stages/closest_flat.py"):
+    for src in ("normalised.py", "stages/per_vertex.py", "stages/closest_flat.py"):
         try:
             h.update((here / src).read_bytes())
         except OSError:  # pragma: no cover

@@ -175,3 +175,48 @@ def test_cli_skin_error_writes_nothing(tmp_path, small, capsys):
     assert code == 2
     assert "at least 2 handles" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_skin_and_the_recipes_start_from_the_same_flat(small):
+    # one weighted-PCA start (stages.closest_flat.initial_flat) and one normalisation
+    from hsis_nlp.problem_file import flat_problem_from_animation
+
+    probs = []
+    skin(small.rest, small.poses, small.faces, handles=3, refine=False,
+         flat_options={"max_iter": 2}, problems_out=probs)
+    recipe = flat_problem_from_animation(small.rest, small.faces, small.poses, 3)
+    np.testing.assert_array_equal(probs[0].x0, recipe.x0)
+    np.testing.assert_array_equal(probs[0].inputs["poses"], recipe.inputs["poses"])
+
+
+def test_unknown_skin_option_names_the_closest(small):
+    with pytest.raises(HsisError, match=r"unknown option 'refine_tl'; did you mean 'refine_tol'"):
+        skin(small.rest, small.poses, small.faces, handles=3, refine_tl=1e-3)
+
+
+def test_a_stage_added_to_the_sequence_is_run_and_reported(small):
+    from hsis_nlp import pipeline
+
+    seen = {}
+
+    def halve_weights_of_handle_0(values, options, log):
+        # a stage after the weights: reads the last fit, returns a new one and its entry
+        fit = pipeline.last_fit(values)
+        seen["before"] = fit.w.copy()
+        w = fit.w.copy()
+        w[:, 0] *= 0.5
+        log.warn("test", "test stage ran")
+        return pipeline.LbsFit(fit.X, w / w.sum(axis=1, keepdims=True)), {"changed": True}
+
+    opts = pipeline.skin_options(handles=3, flat_options={"max_iter": 5}, refine=False)
+    inputs = pipeline.SkinInputs.of(small.rest, small.poses, small.faces, 3)
+    log = pipeline.StageLog()
+    stages = pipeline.STAGES[:4] + (("test", halve_weights_of_handle_0),) + pipeline.STAGES[4:]
+    values, entries = pipeline.run_stages(inputs, opts, log, stages)
+    assert list(entries) == ["per_vertex", "closest_flat", "mves", "weights", "test"]
+    assert entries["test"]["changed"] and entries["test"]["seconds"] > 0
+    assert values["refine"] is None and log.warnings == ["test stage ran"]
+    # the rig comes from the last fit: the test stage's
+    last = pipeline.last_fit(values)
+    assert last is values["test"] and not np.allclose(last.w, seen["before"])
+    np.testing.assert_array_equal(seen["before"], values["weights"].w)

@@ -52,6 +52,37 @@ def pca_flat(x, n_handles, weights=None):
     return np.column_stack([mean, vt[: n_handles - 1].T])
 
 
+#: floor of the ring residual in the PCA confidence, relative to the median residual:
+#: keeps exactly fitted rings (r = 0) from taking all the weight (see TUNING.md)
+CONFIDENCE_FLOOR = 1e-3
+
+
+def initial_flat(per_vertex, n_handles):
+    r"""The start of the closest flat: PCA weighted by how well each ring was fitted.
+
+    .. math:: \omega_i = \frac{1}{r_i + 10^{-3}\,\mathrm{median}(r) + 10^{-15}}
+
+    with ``r_i`` the RMS residual of vertex ``i``'s ring fit (Stage 1), then
+    :func:`pca_flat` of the Stage-1 transformations with these weights. The
+    pipeline and the recipes (:mod:`hsis_nlp.problem_file`) both start here.
+
+    Parameters
+    ----------
+    per_vertex : PerVertexTransforms
+        Stage 1's result (``x`` (N, 12P), ``residual`` (N,)).
+    n_handles : int
+        H.
+
+    Returns
+    -------
+    (12P, H) float array
+        ``[p, B]``.
+    """
+    r = per_vertex.residual
+    conf = 1.0 / (r + CONFIDENCE_FLOOR * float(np.median(r)) + 1e-15)
+    return pca_flat(per_vertex.x, int(n_handles), weights=conf)
+
+
 class FlatChart:
     """Linear chart of the flats near an initial ``[p, B]``.
 
