@@ -372,6 +372,42 @@ def _demo(args):
 
 
 # ---------------------------------------------------------------------------
+# hsis export (glTF 2.0; see hsis_nlp.export)
+
+
+def _export_arguments(parser):
+    parser.add_argument("rest", metavar="REST", help="rest-pose mesh (OBJ, PLY, OFF): "
+                        "the vertices and faces the rig was made for")
+    parser.add_argument("rig", metavar="RIG", help="rig file: .npz (hsis_nlp) or SSD skin text")
+    parser.add_argument("-o", "--out", required=True, metavar="FILE.glb",
+                        help="the glTF 2.0 binary file to write")
+    parser.add_argument("--fps", type=float, default=24.0,
+                        help="poses per second of the animation (default 24)")
+    parser.add_argument("--up", choices=("y", "z"), default="y",
+                        help="the input's up axis: y (default; written as it is, glTF is Y up) "
+                        "or z (turned to Y up)")
+
+
+@register("export", "write a rig and its rest mesh as a glTF 2.0 (.glb) file", _export_arguments)
+def _export(args):
+    from .export import check_exportable, check_glb_target, write_glb
+    from .mesh import load_mesh
+    from .rig import load_rig
+
+    check_glb_target(args.out, "-o", inputs=[args.rest, args.rig])
+    rig = load_rig(args.rig)
+    enc = check_exportable(rig)
+    rest, faces = load_mesh(args.rest)
+    write_glb(args.out, rest, faces, rig, fps=args.fps, up=args.up)
+    sys.stdout.write(
+        f"wrote {args.out}: {rig.n_vertices} vertices, {rig.n_handles} joints ({enc.kind}), "
+        f"{rig.n_poses} keyframes at {args.fps:g} fps, at most {enc.influences} "
+        f"influences per vertex\n"
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------------
 # hsis solve, hsis compare (saved problem files; see hsis_nlp.problem_file)
 
 

@@ -28,3 +28,7 @@ class SolverError(HsisError):
 
 class OutputError(HsisError):
     """An output path cannot be written, or writing it would lose a file hsis did not write."""
+
+
+class ExportError(RigError):
+    """A rig cannot be written in an export format (glTF), or the export's arguments are bad."""
