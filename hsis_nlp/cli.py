@@ -257,7 +257,7 @@ def _check_skin_outputs(args, out_dir, anim):
 
     inputs = list(anim.paths) if hasattr(anim, "paths") else []
     out = OutputDir(out_dir, "-o", inputs=inputs)
-    names = ["rig.npz", "report.json"]
+    names = ["rig.npz", "rig.glb", "report.json"]
     if getattr(args, "write_poses", False):
         names += [f"poses/{n}" for n in _pose_file_names(anim.poses.shape[0])]
     out.check(names)
@@ -274,8 +274,32 @@ def _pose_file_names(n_poses):
     return [f"{p + 1:0{width}d}.obj" for p in range(n_poses)]
 
 
+def _gltf_of(rest, faces, rig, report):
+    """The rig as .glb bytes, or None (and why, in ``report["gltf"]``) if glTF cannot hold it."""
+    from .export import export_problems, glb_bytes
+
+    problems = export_problems(rig)
+    data = None
+    if not problems:
+        try:
+            data = glb_bytes(rest, faces, rig)
+        except HsisError as exc:  # the mesh (no faces ...): the rig itself is kept
+            problems = [str(exc)]
+    report["gltf"] = {"file": None if problems else "rig.glb", "problems": problems}
+    return data
+
+
+def _gltf_line(out_dir, report):
+    g = report.get("gltf") or {}
+    if g.get("file"):
+        return f"wrote {Path(out_dir) / g['file']} (glTF 2.0)\n"
+    return ("no rig.glb: glTF cannot hold this rig (" + "; ".join(g.get("problems", []))
+            + ")\n")
+
+
 def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=None):
-    """Run the pipeline, then write rig.npz and report.json (and poses/) into ``out`` together.
+    """Run the pipeline, then write rig.npz, rig.glb (when glTF can hold the rig; see
+    hsis_nlp.export) and report.json (and poses/) into ``out`` together.
 
     ``out`` and ``problems_out`` are the :class:`~hsis_nlp.output.OutputDir` of
     OUT and of ``--save-problems`` (None: none), checked before the work.
@@ -293,14 +317,19 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
                              ("refine_tol", args.refine_tol)) if v is not None},
     )
     report["inputs"] = pose_sources or {}
+    gltf = _gltf_of(rest, faces, rig, report)
     with out.batch(replace_stale=["poses"] if getattr(args, "write_poses", False) else ()) as b:
         save_rig(b.path("rig.npz"), rig)
+        if gltf is not None:
+            b.write_bytes("rig.glb", gltf)
         if getattr(args, "write_poses", False):
             recon = rig.reconstruct(rest)
             for name, pose in zip(_pose_file_names(len(recon)), recon):
                 write_obj_sequence(b.path(f"poses/{name}").parent, pose[None], faces,
                                    names=[b.path(f"poses/{name}").name])
         b.write_text("report.json", json.dumps(report, indent=1, default=str))
+    if gltf is None and out.owns("rig.glb"):  # an earlier run's, of another rig
+        (out.path / "rig.glb").unlink()
     if problems:
         from .problem_file import problem_stem, save_problem
 
@@ -329,6 +358,7 @@ def _skin(args):
                           {"rest": str(args.rest), "poses": list(args.poses)}, pout)
     _summary_table(report, sys.stdout)
     sys.stdout.write(f"wrote {Path(args.out) / 'rig.npz'} and {Path(args.out) / 'report.json'}\n")
+    sys.stdout.write(_gltf_line(args.out, report))
     return 0
 
 
@@ -353,7 +383,7 @@ def _demo(args):
     anim_names = (["rest.obj", "rig.npz"]
                   + [f"poses/{n}" for n in _pose_file_names(len(anim.poses))])
     anim_out.check(anim_names)
-    res_out.check(["rig.npz", "report.json"])
+    res_out.check(["rig.npz", "rig.glb", "report.json"])
     paths = write_animation(out / "animation", anim)
     anim_out.adopt(anim_names)
     sys.stdout.write(f"{anim.summary()}\nwrote the example to {out / 'animation'}\n")
@@ -366,7 +396,8 @@ def _demo(args):
                      f"{gt['max_distance']:>12.2e}\n")
     sys.stdout.write(f"{'hsis skin':<22}{rig.n_handles:>8}{report['e_rms']:>12.2e}"
                      f"{report['max_distance']:>12.2e}\n")
-    sys.stdout.write(f"\ntry: hsis evaluate {paths.rest} {Path(paths.rest).parent / 'poses'} "
+    sys.stdout.write("\n" + _gltf_line(out / "result", report))
+    sys.stdout.write(f"try: hsis evaluate {paths.rest} {Path(paths.rest).parent / 'poses'} "
                      f"{out / 'result' / 'rig.npz'}\n")
     return 0
 
@@ -390,15 +421,19 @@ def _export_arguments(parser):
 
 @register("export", "write a rig and its rest mesh as a glTF 2.0 (.glb) file", _export_arguments)
 def _export(args):
-    from .export import check_exportable, check_glb_target, write_glb
+    from .export import check_exportable, check_glb_name, glb_bytes
     from .mesh import load_mesh
+    from .output import check_output_file
     from .rig import load_rig
 
-    check_glb_target(args.out, "-o", inputs=[args.rest, args.rig])
+    target = check_glb_name(args.out, "-o")
+    out = check_output_file(target, "-o", inputs=[args.rest, args.rig])
     rig = load_rig(args.rig)
     enc = check_exportable(rig)
     rest, faces = load_mesh(args.rest)
-    write_glb(args.out, rest, faces, rig, fps=args.fps, up=args.up)
+    data = glb_bytes(rest, faces, rig, fps=args.fps, up=args.up)
+    with out.batch() as b:
+        b.write_bytes(target.name, data)
     sys.stdout.write(
         f"wrote {args.out}: {rig.n_vertices} vertices, {rig.n_handles} joints ({enc.kind}), "
         f"{rig.n_poses} keyframes at {args.fps:g} fps, at most {enc.influences} "

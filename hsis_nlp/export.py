@@ -66,14 +66,12 @@ rig, so a program that reorders or splits vertices on import can map them
 back.
 
 Files are written to a temporary file beside the destination and moved into
-place with :func:`os.replace`: a reader never sees a half-written file.
+place with :func:`os.replace` (:func:`hsis_nlp.output.atomic_open`): a reader
+never sees a half-written file.
 """
 
-import contextlib
 import json
-import os
 import struct
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -81,6 +79,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import ExportError
+from .output import atomic_open
 from .rig import Rig
 
 #: most influences (non-zero weights) per vertex a file holds: two sets of 4
@@ -354,6 +353,8 @@ def _slots(weights, n_slots):
     w = np.where(np.abs(weights) > WEIGHT_EPS, weights, 0.0)
     w = np.clip(w, 0.0, None)
     w = w / w.sum(axis=1, keepdims=True)
+    if w.shape[1] < n_slots:  # fewer handles than slots: zero columns fill the set
+        w = np.hstack([w, np.zeros((w.shape[0], n_slots - w.shape[1]))])
     order = np.argsort(-w, axis=1, kind="stable")[:, :n_slots]
     vals = np.take_along_axis(w, order, axis=1)
     joints = np.where(vals > 0, order, 0)
@@ -507,91 +508,13 @@ def glb_bytes(rest, faces, rig, fps=24.0, up="y", name="hsis"):
     ])
 
 
-def _atomic_write(path, data):
-    """Write ``data`` to a temporary file beside ``path``, then move it onto ``path``."""
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise ExportError(
-            f"{path}: the folder {path.parent} does not exist; create it first or choose "
-            "another output path"
-        )
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def _written_by_hsis(path):
-    """True when ``path`` is a .glb whose asset.generator is this module's."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(20)
-            if len(head) < 20:
-                return False
-            magic, version, _ = struct.unpack_from("<III", head, 0)
-            length, kind = struct.unpack_from("<II", head, 12)
-            if magic != _GLB_MAGIC or version != 2 or kind != _CHUNK_JSON or length > 1 << 26:
-                return False
-            doc = json.loads(f.read(length))
-        return doc.get("asset", {}).get("generator") == _GENERATOR
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
-def check_glb_target(path, arg="output file", inputs=()):
-    """Check, before any work, that a .glb may be written at ``path``.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        The destination.
-    arg : str
-        How the user gave it (``-o``), for messages.
-    inputs : sequence of path-like
-        Files the command reads; the destination must be none of them.
-
-    Returns
-    -------
-    pathlib.Path
-
-    Raises
-    ------
-    ExportError
-        The name does not end in .glb, the folder does not exist, the path
-        is an input or a folder, or it is a file that hsis did not write
-        (hsis never overwrites those).
-    """
+def check_glb_name(path, arg="path"):
+    """``path`` as a Path; raises :class:`ExportError` unless it ends in ``.glb``."""
     path = Path(path)
     if path.suffix.lower() != ".glb":
         raise ExportError(
             f"{arg} {path}: a glTF binary file must end in .glb, got "
             f"{path.suffix or 'no suffix'!r}"
-        )
-    if not path.parent.is_dir():
-        raise ExportError(
-            f"{arg} {path}: the folder {path.parent} does not exist; create it first or "
-            "choose another output path"
-        )
-    for item in inputs:
-        if Path(item).exists() and path.exists() and os.path.samefile(item, path):
-            raise ExportError(f"{arg} {path}: is the input file {item}; choose another name")
-    if path.is_dir():
-        raise ExportError(f"{arg} {path}: is a folder; give a file name ending in .glb")
-    if path.exists() and not _written_by_hsis(path):
-        raise ExportError(
-            f"{arg} {path}: the file exists and was not written by hsis; hsis does not "
-            "overwrite it: choose another name, or move the file away yourself"
         )
     return path
 
@@ -620,15 +543,13 @@ def write_glb(path, rest, faces, rig, fps=24.0, up="y", name="hsis"):
     Raises
     ------
     ExportError
-        See :func:`glb_bytes`; nothing is written then.
+        See :func:`glb_bytes` and :func:`check_glb_name`; nothing is written then.
     """
-    path = Path(path)
-    if path.suffix.lower() != ".glb":
-        raise ExportError(
-            f"{path}: a glTF binary file must end in .glb, got {path.suffix or 'no suffix'!r}"
-        )
+    path = check_glb_name(path)
     data = glb_bytes(rest, faces, rig, fps=fps, up=up, name=name)
-    return _atomic_write(path, data)
+    with atomic_open(path, "wb", error=ExportError) as f:
+        f.write(data)
+    return path
 
 
 def read_glb(data):

@@ -3,6 +3,8 @@ evaluation of the file by the specification, the Khronos glTF-Validator, and
 Blender playing the file back (the last two are outside programs; see
 tests/_gltf_tools.py for how they are found and installed)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -10,8 +12,8 @@ from _gltf_tools import (animation, blender_playback, blender_to_gltf, gltf_skin
                          half_diagonal, rig_with, spread_weights, validate, wild_affine)
 from hsis_nlp.cli import main
 from hsis_nlp.errors import ExportError, HsisError
-from hsis_nlp.export import (FIX_OPTIONS, accessor_array, check_exportable, check_glb_target,
-                             export_problems, glb_bytes, read_glb, write_glb)
+from hsis_nlp.export import (FIX_OPTIONS, accessor_array, check_exportable, export_problems,
+                             glb_bytes, read_glb, write_glb)
 from hsis_nlp.rig import Rig, write_obj_sequence
 
 
@@ -26,7 +28,12 @@ def affine_anim():
 
 
 @pytest.fixture(scope="module")
-def cases(rigid_anim, affine_anim):
+def six_anim():
+    return animation(affine=True, n_handles=6, seed=5)
+
+
+@pytest.fixture(scope="module")
+def cases(rigid_anim, affine_anim, six_anim):
     """name -> (rest, faces, rig): the rigs every check runs on."""
     return {
         "rigid_k4": (rigid_anim.rest, rigid_anim.faces, rig_with(rigid_anim, 4)),
@@ -34,6 +41,8 @@ def cases(rigid_anim, affine_anim):
         "affine_k4": (affine_anim.rest, affine_anim.faces, rig_with(affine_anim, 4)),
         "wild_affine_k8": (affine_anim.rest, affine_anim.faces,
                            rig_with(affine_anim, 8, wild_affine(affine_anim))),
+        # fewer handles than the 8 slots of two sets
+        "affine_h6_k6": (six_anim.rest, six_anim.faces, rig_with(six_anim, 6)),
     }
 
 
@@ -54,6 +63,7 @@ def test_encodings(cases):
     assert enc["rigid_k8"] == ("rigid", 8, 2)
     assert enc["affine_k4"] == ("affine", 4, 1)
     assert enc["wild_affine_k8"] == ("affine", 8, 2)
+    assert enc["affine_h6_k6"] == ("affine", 6, 2)
     assert all(export_problems(rig) == [] for _, _, rig in cases.values())
 
 
@@ -123,7 +133,8 @@ def test_bad_mesh_and_options_are_refused(cases, tmp_path):
 # the file itself, read back
 
 
-@pytest.mark.parametrize("name", ["rigid_k4", "rigid_k8", "affine_k4", "wild_affine_k8"])
+@pytest.mark.parametrize("name", ["rigid_k4", "rigid_k8", "affine_k4", "wild_affine_k8",
+                                  "affine_h6_k6"])
 def test_file_reproduces_every_pose_by_the_specification(cases, written, name):
     rest, _, rig = cases[name]
     doc, binary = read_glb(written[name])
@@ -208,21 +219,6 @@ def test_write_is_atomic_and_refusal_writes_nothing(cases, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.glb"]  # no b.glb, no temp file
 
 
-def test_target_check_never_overwrites_a_foreign_file(cases, tmp_path):
-    rest, faces, rig = cases["rigid_k4"]
-    ours = write_glb(tmp_path / "ours.glb", rest, faces, rig)
-    assert check_glb_target(ours) == ours  # hsis wrote it: may be replaced
-    foreign = tmp_path / "theirs.glb"
-    foreign.write_bytes(b"glTF not ours")
-    with pytest.raises(ExportError, match="was not written by hsis"):
-        check_glb_target(foreign, "-o")
-    (tmp_path / "dir.glb").mkdir()
-    with pytest.raises(ExportError, match="is a folder"):
-        check_glb_target(tmp_path / "dir.glb")
-    with pytest.raises(ExportError, match="is the input file"):
-        check_glb_target(ours, "-o", inputs=[ours])
-
-
 # ---------------------------------------------------------------------------
 # hsis export
 
@@ -261,6 +257,63 @@ def test_cli_export_refusals(export_files, tmp_path, capsys):
     code = main(["export", str(export_files["rest"]), str(export_files["rig"]), "-o", str(mine)])
     assert code == 2 and "was not written by hsis" in capsys.readouterr().err
     assert mine.read_bytes() == b"precious"
+    code = main(["export", str(export_files["rest"]), str(export_files["rig"]),
+                 "-o", str(tmp_path / "rig.gltf")])
+    assert code == 2 and "must end in .glb" in capsys.readouterr().err
+    code = main(["export", str(export_files["rest"]), str(export_files["rig"]),
+                 "-o", str(export_files["rig"].with_suffix(".glb").parent)])
+    assert code == 2
+
+
+@pytest.fixture
+def skin_case(tmp_path):
+    anim = animation(affine=False, n_handles=3, n_poses=3)
+    (rest,) = write_obj_sequence(tmp_path / "in", anim.rest[None], anim.faces, names=["rest"],
+                                 precision=17)
+    write_obj_sequence(tmp_path / "in" / "poses", anim.poses, anim.faces, precision=17)
+    return anim, rest, tmp_path / "in" / "poses", tmp_path / "out"
+
+
+def test_skin_writes_rig_glb_when_gltf_can_hold_the_rig(skin_case, capsys, monkeypatch):
+    import hsis_nlp.pipeline as pipeline
+    from hsis_nlp.rig import load_rig
+
+    anim, rest, poses, out = skin_case
+    argv = ["skin", str(rest), str(poses), "-H", "3", "-o", str(out), "-q", "--no-refine"]
+    assert main(argv) == 0
+    assert f"wrote {out / 'rig.glb'} (glTF 2.0)" in capsys.readouterr().out
+    rig = load_rig(out / "rig.npz")
+    doc, binary = read_glb(out / "rig.glb")
+    _, got = gltf_skinned_positions(doc, binary)
+    assert np.abs(got - rig.reconstruct(anim.rest)).max() / half_diagonal(anim.rest) < 1e-5
+    report = json.loads((out / "report.json").read_text())
+    assert report["gltf"] == {"file": "rig.glb", "problems": []}
+
+    # a rig glTF cannot hold: no error, a note, and the earlier rig.glb (hsis's) is gone
+    real_skin = pipeline.skin
+
+    def reflected_skin(*args, **kwargs):
+        rig, rep = real_skin(*args, **kwargs)
+        rig.transforms[0, 0, :, :3] = -rig.transforms[0, 0, :, :3]
+        return rig, rep
+
+    monkeypatch.setattr(pipeline, "skin", reflected_skin)
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "no rig.glb: glTF cannot hold this rig" in text and "--rigid" in text
+    assert not (out / "rig.glb").exists() and (out / "rig.npz").exists()
+    report = json.loads((out / "report.json").read_text())
+    assert report["gltf"]["file"] is None and "reflections" in report["gltf"]["problems"][0]
+
+
+def test_skin_never_overwrites_a_users_rig_glb(skin_case, capsys):
+    anim, rest, poses, out = skin_case
+    out.mkdir()
+    (out / "rig.glb").write_bytes(b"mine")
+    argv = ["skin", str(rest), str(poses), "-H", "3", "-o", str(out), "-q", "--no-refine"]
+    assert main(argv) == 2
+    assert "was not written by hsis" in capsys.readouterr().err
+    assert (out / "rig.glb").read_bytes() == b"mine" and not (out / "rig.npz").exists()
 
 
 # ---------------------------------------------------------------------------
