@@ -635,10 +635,13 @@ def main(argv=None):
         exit through argparse (``SystemExit(2)``). Warnings are printed as
         ``hsis: warning: <message>``.
     """
+    from .interrupt import hard_stop
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        with warnings.catch_warnings():
+        # a Ctrl-C inside a native solver that does not return at once ends hsis with 130
+        with warnings.catch_warnings(), hard_stop(130, "hsis: interrupted"):
             warnings.showwarning = _show_warning
             return int(args._run(args) or 0)
     except HsisError as exc:

@@ -86,7 +86,8 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     """
     if algorithm:
         raise SolverError(f"ipopt takes no algorithm (got ipopt:{algorithm})")
-    solver, opts, build_s = build(problem, options)
+    with interrupt.watch():  # building a large solver takes seconds of native code
+        solver, opts, build_s = build(problem, options)
     x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
     warm = {}
     if lam_g0 is not None:
