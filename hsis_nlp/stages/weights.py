@@ -61,9 +61,36 @@ def solve_weights(G, Y, w0=None, max_sweeps=None, tol=1e-12):
     sweeps : int
     converged : (N,) bool array
     """
-    N, _, H = G.shape
     Q = np.einsum("nrh,nrk->nhk", G, G, optimize=True)
     q = np.einsum("nrh,nr->nh", G, Y, optimize=True)
+    return solve_weights_gram(Q, q, w0=w0, max_sweeps=max_sweeps, tol=tol)
+
+
+def solve_weights_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
+    """:func:`solve_weights` on the normal equations.
+
+    .. math:: w_i = \\arg\\min_{w \\ge 0,\\ 1^T w = 1} w^T Q_i w - 2 q_i^T w
+
+    Parameters
+    ----------
+    Q : (N, H, H) float array
+        ``G_i^T G_i`` (symmetric positive semi-definite).
+    q : (N, H) float array
+        ``G_i^T y_i``.
+    w0 : (N, H) float array, optional
+        Warm start (projected onto the simplex); default uniform.
+    max_sweeps : int, optional
+        Default ``4 H + 10``.
+    tol : float
+        Relative tolerance on the KKT multipliers.
+
+    Returns
+    -------
+    w : (N, H) float array
+    sweeps : int
+    converged : (N,) bool array
+    """
+    N, H = q.shape
     scale = np.maximum(np.trace(Q, axis1=1, axis2=2) / H, 1e-300)
     w = project_to_simplex(np.full((N, H), 1.0 / H) if w0 is None else np.asarray(w0, float))
     free = w > 0

@@ -1,0 +1,260 @@
+"""Rigid handles: per pose, each handle a rotation (det +1) and a translation.
+
+For fixed weights ``W`` the handles minimise
+
+.. math:: E(R, t) = \\sum_{i,p} \\Big\\| \\sum_h w_{ih} (R_{ph} v_i + t_{ph}) - v'_{ip} \\Big\\|^2,
+          \\qquad R_{ph}^T R_{ph} = I,\\ \\det R_{ph} = 1 .
+
+:func:`rigid_handles` is the closed-form update of SSDR (Le & Deng 2012):
+one handle at a time, with the residual of the others fixed,
+``r_i = y_i - sum_{k != h} w_ik T_k vbar_i``; the handle's problem
+``sum_i || w_ih (R v_i + t) - r_i ||^2`` is a weighted orthogonal
+Procrustes problem (weights ``w_ih^2``, targets ``r_i / w_ih``) solved
+exactly by the SVD of a 3x3 cross-covariance, for all poses at once. Each
+handle step is an exact minimisation, so ``E`` never increases.
+
+:func:`rigid_handles_problem` writes the joint problem (all handles, all
+poses) as a CasADi NLP with ``R R^T = I`` as equality constraints (and
+``det R >= 0``), stage ``"rigid_handles"``, for IPOPT and nlopt.
+"""
+
+import casadi as ca
+import numpy as np
+
+from ..errors import ProblemError
+from ..problem import Block, Problem
+from .per_vertex import homogeneous, stacked_positions
+
+
+def nearest_rotations(C):
+    """Rotations maximising ``tr(R C)`` (the Procrustes solution, det +1).
+
+    .. math:: C = U \\Sigma V^T \\;\\Rightarrow\\; R = V \\,\\mathrm{diag}(1, 1, \\det(V U^T))\\, U^T
+
+    Parameters
+    ----------
+    C : (..., 3, 3) float array
+        Cross-covariances ``sum_i a_i (v_i - v_c)(d_i - d_c)^T``.
+
+    Returns
+    -------
+    (..., 3, 3) float array
+    """
+    U, _, Vt = np.linalg.svd(C)
+    V = np.swapaxes(Vt, -1, -2)
+    Ut = np.swapaxes(U, -1, -2)
+    d = np.sign(np.linalg.det(V @ Ut))
+    d = np.where(d == 0, 1.0, d)
+    V = V.copy()
+    V[..., :, 2] *= d[..., None]
+    return V @ Ut
+
+
+def _handle_contribution(Xh, vb_s, P):
+    """``T_ph vbar_i`` for the listed vertices: (n, 3P). ``Xh`` (12P,)."""
+    return vb_s @ Xh.reshape(3 * P, 4).T
+
+
+def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None):
+    """SSDR's handle update: weighted Procrustes, one handle at a time.
+
+    Parameters
+    ----------
+    vb : (N, 4) float array
+        Homogeneous rest positions.
+    Y : (N, 3P) float array
+        Stacked deformed positions.
+    weights : (N, H) float array
+        Fixed weights (sparse or dense; rows on the simplex).
+    handles : (12P, H) float array
+        Current handles (their blocks need not be rigid: each handle is
+        replaced in turn by its rigid optimum given the others).
+    sweeps : int
+        Passes over the handles.
+    order : sequence of int, optional
+        Order of the handles in a pass (default 0..H-1).
+
+    Returns
+    -------
+    handles : (12P, H) float array
+        Every block ``[R | t]`` with ``R`` a rotation.
+    energy : float
+        ``sum_i || V_i X w_i - y_i ||^2`` after the update.
+    """
+    N, R3 = Y.shape
+    P = R3 // 3
+    H = weights.shape[1]
+    X = np.array(handles, dtype=float, copy=True)
+    W = np.asarray(weights, float)
+    v = vb[:, :3]
+    # current reconstruction, updated as each handle changes
+    rec = np.zeros((N, R3))
+    members = []
+    for h in range(H):
+        idx = np.nonzero(W[:, h] > 0)[0]
+        members.append(idx)
+        if idx.size:
+            rec[idx] += W[idx, h, None] * _handle_contribution(X[:, h], vb[idx], P)
+    for _ in range(int(sweeps)):
+        for h in (range(H) if order is None else order):
+            idx = members[h]
+            if idx.size == 0:
+                continue
+            w = W[idx, h]
+            old = _handle_contribution(X[:, h], vb[idx], P)
+            # residual of the others: r = y - (rec - w T_h v)
+            r = Y[idx] - rec[idx] + w[:, None] * old  # (n, 3P)
+            a = w * w
+            sa = a.sum()
+            vc = (a @ v[idx]) / sa  # (3,)
+            dc = (w @ r) / sa  # (3P,) = sum a (r/w) / sum a
+            # C_p = sum_i w_i (v_i - vc)(r_ip - w_i dc_p)^T
+            rt = (r - w[:, None] * dc[None]).reshape(-1, P, 3)
+            C = np.einsum("n,nc,npd->pcd", w, v[idx] - vc, rt)
+            Rp = nearest_rotations(C)  # (P, 3, 3)
+            tp = dc.reshape(P, 3) - Rp @ vc
+            T = np.concatenate([Rp, tp[:, :, None]], axis=2)  # (P, 3, 4)
+            X[:, h] = T.reshape(-1)
+            new = _handle_contribution(X[:, h], vb[idx], P)
+            rec[idx] += w[:, None] * (new - old)
+    E = float(((rec - Y) ** 2).sum())
+    return X, E
+
+
+def region_rigid_fit(vb, Y, labels, n_handles):
+    """Rigid transformation per region and pose (one-hot weights, exact).
+
+    Parameters
+    ----------
+    vb : (N, 4) float array
+    Y : (N, 3P) float array
+    labels : (N,) int array
+        Region (handle) of each vertex, in ``0..H-1``.
+    n_handles : int
+
+    Returns
+    -------
+    (12P, H) float array
+        A region without vertices gets the identity.
+    """
+    N, R3 = Y.shape
+    P = R3 // 3
+    H = int(n_handles)
+    W = np.zeros((N, H))
+    W[np.arange(N), labels] = 1.0
+    X0 = np.tile(np.eye(3, 4).reshape(-1), P)[:, None].repeat(H, axis=1)
+    X, _ = rigid_handles(vb, Y, W, X0, sweeps=1)
+    return X
+
+
+def rigidity_violation(handles):
+    """Largest ``|R^T R - I|`` and smallest ``det R`` over all blocks.
+
+    Parameters
+    ----------
+    handles : (12P, H) float array
+
+    Returns
+    -------
+    orth : float
+    min_det : float
+    """
+    H = handles.shape[1]
+    T = handles.T.reshape(H, -1, 3, 4)
+    R = T[..., :3]
+    orth = float(np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max())
+    return orth, float(np.linalg.det(R).min())
+
+
+def rigid_handles_problem(rest, poses, weights, handles):
+    """The rigid handle problem for fixed weights as a CasADi NLP.
+
+    .. math:: \\min_X \\sum_i \\| V_i X w_i - y_i \\|^2 = \\mathrm{tr}(G^T M G) - 2\\,
+              \\mathrm{tr}(G^T B) + \\|Y\\|^2, \\quad
+              R_{ph} R_{ph}^T = I,\\ \\det R_{ph} \\ge 0,
+
+    with ``K_i = vbar_i kron w_i``, ``M = sum_i K_i K_i^T`` (4H x 4H),
+    ``B = sum_i K_i y_i^T`` (4H x 3P) and ``G[cH + h, r] = X[4r + c, h]``.
+
+    Parameters
+    ----------
+    rest : (N, 3) float array
+    poses : (P, N, 3) float array
+    weights : (N, H) float array
+        Fixed weights.
+    handles : (12P, H) float array
+        Initial point (rigid blocks, e.g. :func:`region_rigid_fit`).
+
+    Returns
+    -------
+    Problem
+        stage ``"rigid_handles"``; x = ``vec(X)`` column-major (handle-major:
+        ``x[12P h + 12p + 4r + c] = T_ph[r, c]``); ``6PH`` equalities (upper
+        triangle of ``R R^T - I``) and ``PH`` inequalities ``det R >= 0``;
+        metrics give ``e_rms`` and the constraint residuals.
+    """
+    rest = np.asarray(rest, float)
+    poses = np.asarray(poses, float)
+    weights = np.asarray(weights, float)
+    handles = np.asarray(handles, float)
+    if poses.ndim != 3 or rest.ndim != 2 or poses.shape[1:] != rest.shape:
+        raise ProblemError(f"rigid_handles: rest (N, 3) and poses (P, N, 3) expected, got "
+                           f"{rest.shape} and {poses.shape}")
+    P, N, _ = poses.shape
+    if weights.ndim != 2 or weights.shape[0] != N:
+        raise ProblemError(f"rigid_handles: weights must be (N, H) = ({N}, H), got "
+                           f"{weights.shape}")
+    H = weights.shape[1]
+    if handles.shape != (12 * P, H):
+        raise ProblemError(f"rigid_handles: handles must be (12P, H) = ({12 * P}, {H}), got "
+                           f"{handles.shape}")
+    vb = homogeneous(rest)
+    Y = stacked_positions(poses)
+    KT = (vb.T[:, None, :] * weights.T[None]).reshape(4 * H, N)
+    M = KT @ KT.T
+    B = KT @ Y  # (4H, 3P)
+    c = float((Y ** 2).sum())
+    n = 12 * P * H
+    x = ca.SX.sym("x", n)
+    # G (4H, 3P), column-major vec: Gvec[r*4H + c*H + h] = x[12P h + 4r + c]
+    r_, c_, h_ = np.meshgrid(np.arange(3 * P), np.arange(4), np.arange(H), indexing="ij")
+    perm = (12 * P * h_ + 4 * r_ + c_).reshape(-1)
+    G = ca.reshape(x[perm.tolist()], 4 * H, 3 * P)
+    f = ca.sum1(ca.sum2(G * ca.mtimes(ca.DM(M), G))) - 2 * ca.sum1(ca.sum2(G * ca.DM(B))) + c
+    eqs, dets = [], []
+    iu = np.triu_indices(3)
+    for h in range(H):
+        for p in range(P):
+            o = 12 * P * h + 12 * p
+            R = ca.reshape(x[o:o + 12], 4, 3).T[:, :3]
+            E = ca.mtimes(R, R.T) - ca.DM.eye(3)
+            eqs += [E[int(a), int(b)] for a, b in zip(*iu)]
+            dets.append(ca.det(R))
+    g = ca.vertcat(*eqs, *dets)
+    m_eq = 6 * P * H
+
+    def metrics(xv):
+        from .closest_flat import _e_rms_normalised
+
+        X = np.asarray(xv).reshape(H, 12 * P).T
+        rec = (np.einsum("nc,rch,nh->nr", vb, X.reshape(3 * P, 4, H), weights)
+               .reshape(N, P, 3).transpose(1, 0, 2))
+        orth, mind = rigidity_violation(X)
+        return {"e_rms": _e_rms_normalised(poses, rec), "orthogonality": orth, "min_det": mind}
+
+    return Problem(
+        stage="rigid_handles",
+        x=x,
+        f=f,
+        g=g,
+        lbx=None,
+        ubx=None,
+        lbg=np.zeros(m_eq + P * H),
+        ubg=np.concatenate([np.zeros(m_eq), np.full(P * H, np.inf)]),
+        x0=handles.T.reshape(-1),
+        blocks={"handles": Block(0, n, (12 * P, H))},
+        inputs={"rest": rest, "poses": poses, "weights": weights, "handles": handles},
+        options={},
+        metrics=metrics,
+        name=f"N={N},P={P},H={H}",
+    )
