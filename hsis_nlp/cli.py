@@ -187,6 +187,12 @@ def _skin_options(parser):
     parser.add_argument("--refine-tol", type=float, default=None,
                         help="Stage 5 stops when one iteration lowers the error by less than "
                         "this fraction (default: hsis_nlp.pipeline.REFINE_TOL, 1e-3)")
+    parser.add_argument("--max-influences", type=int, default=None, metavar="K",
+                        help="at most K non-zero weights per vertex (4 for glTF and game "
+                        "engines), found jointly with the handles; default dense")
+    parser.add_argument("--rigid", action="store_true",
+                        help="handles that rotate and translate only (det +1, no shear), "
+                        "as glTF joints and game engines take them")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
 
@@ -251,6 +257,20 @@ def _problem_stems(n_vertices, handles):
             problem_stem("weights", f"N={n_vertices},H={H}")]
 
 
+def _shippable_problem_stems(args, n_poses, n_vertices):
+    """Stems of the problems the K-sparse / rigid stage saves (none when it does not run)."""
+    from .problem_file import problem_stem
+
+    K, rigid, H = getattr(args, "max_influences", None), getattr(args, "rigid", False), args.handles
+    if K is None and not rigid:
+        return []
+    K = H if K is None else min(K, H)
+    stems = [problem_stem("sparse_weights", f"N={n_vertices},H={H},K={K}")]
+    if rigid:
+        stems.append(problem_stem("rigid_handles", f"N={n_vertices},P={n_poses},H={H}"))
+    return stems
+
+
 def _check_skin_outputs(args, out_dir, anim):
     """Check every output of a skin run before the work: OutputDir of OUT (and --save-problems)."""
     from .output import OutputDir
@@ -264,8 +284,9 @@ def _check_skin_outputs(args, out_dir, anim):
     pout = None
     if getattr(args, "save_problems", None):
         pout = OutputDir(args.save_problems, "--save-problems", inputs=inputs)
-        pout.check([stem + ext for stem in _problem_stems(anim.rest.shape[0], args.handles)
-                    for ext in (".json", ".npz")])
+        stems = _problem_stems(anim.rest.shape[0], args.handles)
+        stems += _shippable_problem_stems(args, *anim.poses.shape[:2])
+        pout.check([stem + ext for stem in stems for ext in (".json", ".npz")])
     return out, pout
 
 
@@ -313,6 +334,7 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
         flat_solver=args.flat_solver, flat_options=_key_values(args.flat_option, "--flat-option"),
         outlier_fraction=args.outlier_fraction, seed=args.seed,
         progress=_progress(args.quiet), problems_out=problems, mves_rounds=args.mves_rounds,
+        max_influences=args.max_influences, rigid=args.rigid,
         **{k: v for k, v in (("mves_time_limit", args.mves_time_limit),
                              ("refine_tol", args.refine_tol)) if v is not None},
     )

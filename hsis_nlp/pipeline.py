@@ -85,6 +85,9 @@ MVES_ROUNDS = ("barrier", "ipopt")
 
 #: defaults of skin() that the command line shows too
 REFINE_TOL = 1e-3
+#: stopping rule of the K-sparse / rigid alternation (stages/shippable.py)
+SHIPPABLE_TOL = 1e-4
+SHIPPABLE_MAX_ITER = 40
 MVES_TIME_LIMIT = 180.0
 
 
@@ -151,6 +154,10 @@ class SkinOptions:
     seed: int = 0
     mves_time_limit: float = MVES_TIME_LIMIT
     mves_rounds: str = "barrier"
+    max_influences: int = None
+    rigid: bool = False
+    shippable_tol: float = SHIPPABLE_TOL
+    shippable_max_iter: int = SHIPPABLE_MAX_ITER
 
 
 def skin_options(**given):
@@ -170,6 +177,10 @@ def skin_options(**given):
                             + (f"; did you mean {close[0]!r}?" if close else "")
                             + f" (options: {', '.join(names)})")
     opts = SkinOptions(**given)
+    K = opts.max_influences
+    if K is not None and (isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1):
+        raise HsisError(f"max_influences: expected an integer >= 1 (4 for game engines) or "
+                        f"None (dense), got {K!r}")
     if opts.mves_rounds not in MVES_ROUNDS:
         raise HsisError(f"mves_rounds: expected one of {', '.join(MVES_ROUNDS)}, "
                         f"got {opts.mves_rounds!r}")
@@ -416,6 +427,41 @@ def refine_stage(values, options, log):
                           "energy": hist[-1]}
 
 
+def shippable_stage(values, options, log):
+    """K-sparse weights and rigid or affine handles from the dense rig (``max_influences``,
+    ``rigid``; skipped when neither is asked for)."""
+    if options.max_influences is None and not options.rigid:
+        return None, None
+    from .stages.shippable import shippable_rig
+
+    inp = values["inputs"]
+    fit = last_fit(values)
+    H = fit.w.shape[1]
+    K = H if options.max_influences is None else min(int(options.max_influences), H)
+    kind = "rigid" if options.rigid else "affine"
+    log.say("shippable", f"at most {K} influences, {kind} handles")
+    res = shippable_rig(
+        inp.vb, inp.Y, fit.X, fit.w, K, rigid=options.rigid, tol=options.shippable_tol,
+        max_iter=options.shippable_max_iter,
+        progress=lambda it, E: log.say("shippable", f"iteration {it}: E_RMS ~ "
+                                       f"{inp.e_rms(E):.4f}") if it % 5 == 0 else None)
+
+    def weights_problem():
+        from .stages.sparse_weights import sparse_weights_problem
+        u = np.take_along_axis(res.weights, res.support, axis=1)
+        return sparse_weights_problem(inp.rest_n, inp.poses_n, res.handles, res.support, w0=u)
+    log.keep_problem(weights_problem)
+    if options.rigid:
+        def handles_problem():
+            from .stages.rigid_handles import rigid_handles_problem
+            return rigid_handles_problem(inp.rest_n, inp.poses_n, res.weights, res.handles)
+        log.keep_problem(handles_problem)
+    return LbsFit(res.handles, res.weights), {
+        "max_influences": K, "handles": kind, "iterations": len(res.history) - 1,
+        "initial_energy": res.history[0], "energy": res.history[-1],
+        "e_rms_history": [float(inp.e_rms(E)) for E in res.history]}
+
+
 #: the stages of :func:`skin`, in order: (name in the report, function)
 STAGES = (
     ("per_vertex", per_vertex_stage),
@@ -423,6 +469,7 @@ STAGES = (
     ("mves", mves_stage),
     ("weights", weights_stage),
     ("refine", refine_stage),
+    ("shippable", shippable_stage),
 )
 
 
@@ -497,6 +544,15 @@ def skin(rest, poses, faces, handles=10, *, progress=None, problems_out=None, bl
             IPOPT finishes each final round from its point) or ``"ipopt"``
             (IPOPT throughout, loose while growing). Either way the last
             solve is IPOPT's.
+        max_influences : int or None
+            At most this many non-zero weights per vertex (4 for glTF and
+            game engines), found jointly with the handles from the dense rig
+            (``hsis_nlp.stages.shippable``); None keeps the dense weights.
+        rigid : bool
+            Handles that are a rotation (det +1) and a translation per pose
+            (SSDR's Procrustes update, alternated with the weights).
+        shippable_tol, shippable_max_iter : float, int
+            Stopping rule of that alternation.
 
     Returns
     -------
@@ -519,6 +575,8 @@ def skin(rest, poses, faces, handles=10, *, progress=None, problems_out=None, bl
         rig = Rig(fit.w, transforms, metadata={
             "method": "hsis_nlp", "version": __version__, "handles": inputs.H,
             "refine": bool(opts.refine),
+            "influences": int(rig_influences(fit.w)),
+            "handle_kind": "rigid" if opts.rigid else "affine",
         })
         ev = evaluate(inputs.rest, inputs.poses, rig)
         return rig, _report(inputs, opts, entries, log, ev, time.perf_counter() - t_all)
@@ -545,12 +603,19 @@ def _report(inputs, opts, entries, log, ev, seconds):
             "outlier_fraction": opts.outlier_fraction, "refine_tol": opts.refine_tol,
             "refine_max_iter": opts.refine_max_iter, "seed": opts.seed,
             "mves_time_limit": opts.mves_time_limit, "mves_rounds": opts.mves_rounds,
+            "max_influences": opts.max_influences, "rigid": bool(opts.rigid),
+            "shippable_tol": opts.shippable_tol, "shippable_max_iter": opts.shippable_max_iter,
             "mves_barrier_options": ({"growing": MVES_BARRIER_LOOSE, "warm": MVES_BARRIER_WARM,
                                       "final": MVES_BARRIER_FINAL}
                                      if opts.mves_rounds == "barrier" else None),
         },
         "versions": _versions(),
     }
+
+
+def rig_influences(w):
+    """Most non-zero weights of a vertex: (N, H) weights -> int."""
+    return int((np.asarray(w) > 0).sum(axis=1).max())
 
 
 def _transforms(X, P):

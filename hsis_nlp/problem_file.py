@@ -59,6 +59,8 @@ BUILDERS = {
     "closest_flat": "hsis_nlp.stages.closest_flat:closest_flat_problem",
     "mves": "hsis_nlp.stages.mves:mves_problem",
     "weights": "hsis_nlp.stages.weights:weights_problem",
+    "sparse_weights": "hsis_nlp.stages.sparse_weights:sparse_weights_problem",
+    "rigid_handles": "hsis_nlp.stages.rigid_handles:rigid_handles_problem",
 }
 
 _INPUT_PREFIX = "inputs."

@@ -7,7 +7,9 @@ Usage (from the repository root)::
 
 Every case is a synthetic LBS animation from :func:`hsis_nlp.synthetic.make_animation`
 run through :func:`hsis_nlp.pipeline.skin`, which hands back the three stage
-problems it solved (closest flat, MVES, weights). Each is saved with
+problems it solved (closest flat, MVES, weights; for ``SHIP_CASES``, run with
+``max_influences`` and ``rigid``, the K-sparse weight QP and the rigid handle
+problem instead). Each is saved with
 :func:`hsis_nlp.problem_file.save_problem` and a reference objective: the
 lowest objective of the feasible, converged tight-tolerance solves listed in
 ``REFERENCE_SOLVES`` (the other candidates are kept in the provenance, so the
@@ -34,6 +36,13 @@ CASES = {
     "creature-h5": dict(n_handles=5, n_poses=4, shape="creature", resolution=6, noise=0.001,
                         seed=1),
 }
+#: shippable-rig cases: make_animation arguments and the extra skin() options; only the
+#: stage problems of the K-sparse / rigid alternation are saved
+SHIP_CASES = {
+    "tube-h3-k2-rigid": (dict(n_handles=3, n_poses=2, shape="tube", resolution=6, affine=False,
+                              noise=0.002, seed=3), dict(max_influences=2, rigid=True)),
+}
+SHIP_STAGES = ("sparse_weights", "rigid_handles")
 
 #: stage -> tight-tolerance solves whose best feasible point is the reference
 REFERENCE_SOLVES = {
@@ -64,6 +73,14 @@ REFERENCE_SOLVES = {
         ("ipopt", {"tol": 1e-12, "max_iter": 3000}),
         ("nlopt:LD_SLSQP", {"ftol_rel": 1e-15, "xtol_rel": 1e-14, "maxtime": 300}),
     ],
+    "sparse_weights": [
+        ("ipopt", {"tol": 1e-12, "max_iter": 3000}),
+        ("nlopt:LD_SLSQP", {"ftol_rel": 1e-15, "xtol_rel": 1e-14, "maxtime": 300}),
+    ],
+    "rigid_handles": [
+        ("ipopt", {"tol": 1e-12, "max_iter": 3000}),
+        ("nlopt:LD_SLSQP", {"ftol_rel": 1e-15, "xtol_rel": 1e-12, "maxtime": 300}),
+    ],
 }
 
 #: reference tolerance: REFERENCE_RTOL * |f| (objective), E_RMS_RTOL * E_RMS
@@ -71,7 +88,8 @@ REFERENCE_RTOL = 1e-4
 E_RMS_RTOL = 1e-3
 FEASIBLE = 1e-6
 
-STAGE_FILE = {"closest_flat": "flat", "mves": "mves", "weights": "weights"}
+STAGE_FILE = {"closest_flat": "flat", "mves": "mves", "weights": "weights",
+              "sparse_weights": "sparse-weights", "rigid_handles": "rigid-handles"}
 
 
 def reference(problem, say, previous=None, only=None):
@@ -113,7 +131,7 @@ def reference(problem, say, previous=None, only=None):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent))
-    ap.add_argument("--only", action="append", choices=sorted(CASES))
+    ap.add_argument("--only", action="append", choices=sorted(CASES) + sorted(SHIP_CASES))
     ap.add_argument("--refresh", metavar="STAGE", action="append",
                     choices=sorted(REFERENCE_SOLVES),
                     help="do not rebuild: run the reference solves of STAGE on the saved "
@@ -132,15 +150,17 @@ def _run(args):
     out = Path(args.out)
     if args.refresh:
         return refresh(out, args.only or list(CASES), args.refresh, args.solver)
-    for case in args.only or CASES:
-        kw = CASES[case]
+    for case in args.only or [*CASES, *SHIP_CASES]:
+        kw, extra = (CASES[case], {}) if case in CASES else SHIP_CASES[case]
         anim = make_animation(**kw)
         probs = []
         t = time.perf_counter()
         _, report = skin(anim.rest, anim.poses, anim.faces, handles=kw["n_handles"],
-                         problems_out=probs)
+                         problems_out=probs, **extra)
         print(f"{case}: {anim.summary()}; skin E_RMS {report['e_rms']:.4f} "
               f"({time.perf_counter() - t:.1f} s)")
+        if extra:
+            probs = [p for p in probs if p.stage in SHIP_STAGES]
         for prob in probs:
             print(f"  {prob.describe()}")
             ref, cands = reference(prob, print)
@@ -149,6 +169,7 @@ def _run(args):
                 "generator": "problems/make_suite.py",
                 "case": case,
                 "make_animation": kw,
+                **({"skin_options": extra} if extra else {}),
                 "pipeline": "hsis_nlp.pipeline.skin(problems_out=...), normalised coordinates",
                 "reference_candidates": cands,
             })

@@ -1,0 +1,95 @@
+"""Rigid handles: the weighted Procrustes step (SSDR) and its CasADi NLP."""
+
+import numpy as np
+import pytest
+
+from hsis_nlp.backends import solve
+from hsis_nlp.errors import ProblemError
+from hsis_nlp.stages.per_vertex import homogeneous, stacked_positions
+from hsis_nlp.stages.rigid_handles import (
+    nearest_rotations, region_rigid_fit, rigid_handles, rigid_handles_problem,
+    rigidity_violation)
+from hsis_nlp.synthetic import _rotation as _rodrigues
+from hsis_nlp.synthetic import make_animation
+
+
+def _rotation(axis, angle):
+    axis = np.asarray(axis, float)
+    return _rodrigues(axis / np.linalg.norm(axis, axis=-1, keepdims=True), np.asarray(angle))
+
+
+@pytest.fixture(scope="module")
+def rigid_anim():
+    return make_animation(n_handles=3, n_poses=2, shape="tube", resolution=6, affine=False,
+                          noise=0.01, seed=1)
+
+
+def test_nearest_rotations_are_proper_and_optimal():
+    rng = np.random.default_rng(0)
+    C = rng.normal(size=(50, 3, 3))
+    R = nearest_rotations(C)
+    np.testing.assert_allclose(np.swapaxes(R, 1, 2) @ R, np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    best = np.einsum("nij,nji->n", R, C)
+    for _ in range(20):
+        Z = _rotation(rng.normal(size=(50, 3)), rng.uniform(0, np.pi, 50))
+        assert (np.einsum("nij,nji->n", Z, C) <= best + 1e-12).all()
+
+
+def test_region_fit_recovers_rigid_regions_exactly():
+    rng = np.random.default_rng(1)
+    N, P, H = 60, 3, 3
+    rest = rng.normal(size=(N, 3))
+    labels = np.arange(N) % H
+    T = np.zeros((P, H, 3, 4))
+    for p in range(P):
+        for h in range(H):
+            T[p, h, :, :3] = _rotation(rng.normal(size=3), rng.uniform(0, 3))
+            T[p, h, :, 3] = rng.normal(size=3)
+    poses = np.einsum("pnrc,nc->pnr", T[:, labels], homogeneous(rest))
+    X = region_rigid_fit(homogeneous(rest), stacked_positions(poses), labels, H)
+    np.testing.assert_allclose(X.T.reshape(H, P, 3, 4), T.transpose(1, 0, 2, 3), atol=1e-10)
+
+
+def test_sweeps_never_increase_the_error_and_keep_rotations(rigid_anim):
+    a = rigid_anim
+    vb, Y, W = homogeneous(a.rest), stacked_positions(a.poses), a.rig.weights
+    X = region_rigid_fit(vb, Y, np.argmax(W, axis=1), W.shape[1])
+    E = [float(((np.einsum("nc,rch,nh->nr", vb, X.reshape(-1, 4, 3), W) - Y) ** 2).sum())]
+    for _ in range(30):
+        X, e = rigid_handles(vb, Y, W, X)
+        E.append(e)
+    assert (np.diff(E) <= 1e-12 * E[0]).all()
+    assert E[-1] < E[0]
+    orth, min_det = rigidity_violation(X)
+    assert orth < 1e-12 and min_det > 0.999
+
+
+@pytest.mark.parametrize("solver,opts", [("ipopt", {"tol": 1e-12}),
+                                         ("nlopt:LD_SLSQP", {"ftol_rel": 1e-15,
+                                                             "xtol_rel": 1e-12})])
+def test_nlp_agrees_with_the_closed_form(rigid_anim, solver, opts):
+    a = rigid_anim
+    vb, Y, W = homogeneous(a.rest), stacked_positions(a.poses), a.rig.weights
+    X0 = region_rigid_fit(vb, Y, np.argmax(W, axis=1), W.shape[1])
+    X = X0
+    for _ in range(300):
+        X, E = rigid_handles(vb, Y, W, X)
+    prob = rigid_handles_problem(a.rest, a.poses, W, X0)
+    assert prob.evaluate(X.T.reshape(-1)) == pytest.approx(E, rel=1e-10)
+    res = solve(prob, solver, opts)
+    assert res.ok
+    assert res.constraint_violation < 1e-8
+    assert res.objective == pytest.approx(E, rel=1e-6)
+    m = prob.stage_metrics(res.x)
+    assert m["orthogonality"] < 1e-6 and m["min_det"] > 0.99
+
+
+def test_nlp_refuses_wrong_shapes(rigid_anim):
+    a = rigid_anim
+    W = a.rig.weights
+    with pytest.raises(ProblemError, match="handles must be"):
+        rigid_handles_problem(a.rest, a.poses, W, np.zeros((5, 3)))
+    with pytest.raises(ProblemError, match="weights must be"):
+        rigid_handles_problem(a.rest, a.poses, W[:5], np.zeros((24, 3)))

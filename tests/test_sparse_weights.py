@@ -1,0 +1,135 @@
+"""K-sparse weights: the batched support QP, support choice, the CasADi problem."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from hsis_nlp.backends import solve
+from hsis_nlp.errors import ProblemError
+from hsis_nlp.stages.per_vertex import homogeneous, stacked_positions
+from hsis_nlp.stages.sparse_weights import (
+    drop_one, greedy_supports, handle_gram, removal_scores, solve_on_support,
+    sparse_weights, sparse_weights_problem, support_weights, swap_supports)
+
+
+def _random_rig(N=40, P=3, H=6, seed=0):
+    rng = np.random.default_rng(seed)
+    rest = rng.normal(size=(N, 3))
+    X = np.tile(np.eye(3, 4).reshape(-1), P)[:, None] + 0.3 * rng.normal(size=(12 * P, H))
+    vb = homogeneous(rest)
+    w = rng.dirichlet(np.ones(H) * 0.5, size=N)
+    G = np.einsum("nc,rch->nrh", vb, X.reshape(3 * P, 4, H))
+    Y = np.einsum("nrh,nh->nr", G, w) + 0.05 * rng.normal(size=(N, 3 * P))
+    poses = Y.reshape(N, P, 3).transpose(1, 0, 2)
+    return rest, poses, X, vb, Y
+
+
+def _brute_force(Qi, qi, ci, S):
+    """Exact simplex QP on support S by enumerating every face."""
+    best = np.inf
+    for r in range(1, len(S) + 1):
+        for F in itertools.combinations(S, r):
+            F = list(F)
+            k = len(F)
+            K = np.zeros((k + 1, k + 1))
+            K[:k, :k] = Qi[np.ix_(F, F)]
+            K[:k, k] = K[k, :k] = 1
+            sol = np.linalg.lstsq(K, np.r_[qi[F], 1.0], rcond=None)[0][:k]
+            if (sol >= -1e-12).all():
+                w = np.zeros(len(qi))
+                w[F] = sol
+                best = min(best, w @ Qi @ w - 2 * qi @ w + ci)
+    return best
+
+
+def test_support_qp_is_exact_and_k_sparse():
+    rest, poses, X, vb, Y = _random_rig()
+    Q, q, c = handle_gram(X, vb, Y)
+    rng = np.random.default_rng(1)
+    S = np.array([rng.choice(6, 3, replace=False) for _ in range(40)])
+    sw = solve_on_support(Q, q, c, S)
+    assert (sw.weights >= 0).all()
+    np.testing.assert_allclose(sw.weights.sum(axis=1), 1.0, atol=1e-12)
+    assert ((sw.weights > 0).sum(axis=1) <= 3).all()
+    mask = np.zeros((40, 6), bool)
+    np.put_along_axis(mask, S, True, axis=1)
+    assert (sw.weights[~mask] == 0).all()
+    for i in range(40):
+        assert sw.energy[i] == pytest.approx(_brute_force(Q[i], q[i], c[i], S[i]), rel=1e-9,
+                                             abs=1e-12)
+
+
+def test_greedy_and_swaps_never_lose_and_find_good_supports():
+    rest, poses, X, vb, Y = _random_rig(seed=2)
+    Q, q, c = handle_gram(X, vb, Y)
+    g = greedy_supports(Q, q, c, 2)
+    assert g.support.shape == (40, 2)
+    sw = swap_supports(Q, q, c, g)
+    assert (sw.energy <= g.energy + 1e-12).all()
+    # the best support of size 2 by exhaustive search: greedy + swaps reach it on most vertices
+    best = np.array([min(_brute_force(Q[i], q[i], c[i], list(S))
+                         for S in itertools.combinations(range(6), 2)) for i in range(40)])
+    assert (sw.energy >= best - 1e-9).all()
+    assert np.mean(sw.energy <= best * (1 + 1e-9) + 1e-12) >= 0.8
+    # the chosen supports are much better than the largest dense weights
+    dense = solve_on_support(Q, q, c, np.tile(np.arange(6), (40, 1)))
+    top = np.argsort(-dense.weights, axis=1)[:, :2]
+    assert sw.energy.sum() < solve_on_support(Q, q, c, top).energy.sum()
+
+
+def test_sparse_weights_keeps_the_current_support_where_it_is_better():
+    rest, poses, X, vb, Y = _random_rig(seed=3)
+    Q, q, c = handle_gram(X, vb, Y)
+    cur = solve_on_support(Q, q, c, np.tile(np.arange(3), (40, 1)))
+    new = sparse_weights(Q, q, c, 3, current=cur, greedy=True, swaps=1)
+    assert (new.energy <= cur.energy + 1e-12).all()
+    assert ((new.weights > 0).sum(axis=1) <= 3).all()
+    with pytest.raises(ProblemError, match="current support"):
+        sparse_weights(Q, q, c, 2, current=cur)
+
+
+def test_removal_scores_bound_the_gain_of_adding_a_handle():
+    rest, poses, X, vb, Y = _random_rig(seed=4)
+    Q, q, c = handle_gram(X, vb, Y)
+    S = np.tile([0, 1], (40, 1))
+    cur = solve_on_support(Q, q, c, S)
+    score = removal_scores(Q, q, cur.weights)
+    for j in range(2, 6):
+        gain = cur.energy - solve_on_support(Q, q, c, np.c_[S, np.full(40, j)]).energy
+        assert (score[:, j] <= gain + 1e-9).all()
+        assert (score[:, j] >= 0).all()
+
+
+def test_drop_one_removes_the_cheapest_member():
+    rest, poses, X, vb, Y = _random_rig(seed=5)
+    Q, q, c = handle_gram(X, vb, Y)
+    cur = solve_on_support(Q, q, c, np.tile(np.arange(4), (40, 1)))
+    d = drop_one(Q, q, c, cur)
+    assert d.support.shape == (40, 3)
+    for a in range(4):
+        rest_of = np.tile(np.delete(np.arange(4), a), (40, 1))
+        assert (d.energy <= solve_on_support(Q, q, c, rest_of).energy + 1e-12).all()
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "nlopt:LD_SLSQP"])
+def test_problem_agrees_with_the_batched_solver(solver):
+    rest, poses, X, vb, Y = _random_rig(N=25, seed=6)
+    Q, q, c = handle_gram(X, vb, stacked_positions(poses))
+    g = swap_supports(Q, q, c, greedy_supports(Q, q, c, 3))
+    prob = sparse_weights_problem(rest, poses, X, g.support)
+    res = solve(prob, solver, {"tol": 1e-12} if solver == "ipopt" else {"ftol_rel": 1e-14})
+    assert res.constraint_violation < 1e-8
+    assert res.objective == pytest.approx(g.energy.sum(), rel=1e-6)
+    u = prob.blocks["weights"].take(res.x).T
+    np.testing.assert_allclose(support_weights(g.support, u, 6), g.weights, atol=1e-4)
+
+
+def test_problem_refuses_bad_supports():
+    rest, poses, X, vb, Y = _random_rig(N=10)
+    with pytest.raises(ProblemError, match="repeats"):
+        sparse_weights_problem(rest, poses, X, np.tile([0, 0], (10, 1)))
+    with pytest.raises(ProblemError, match="0..5"):
+        sparse_weights_problem(rest, poses, X, np.tile([0, 7], (10, 1)))
+    with pytest.raises(ProblemError, match="int array"):
+        sparse_weights_problem(rest, poses, X, np.zeros((10, 2)))
