@@ -94,7 +94,7 @@ def test_unknown_stage(saved_flat):
     path = saved_flat[0]
     _edit_manifest(path, stage="teleport")
     with pytest.raises(ProblemError, match=r"unknown stage 'teleport'; this hsis_nlp builds "
-                                           r"closest_flat, mves, weights"):
+                                           r"closest_flat, mves, rigid_handles, sparse_weights, weights"):
         load_problem(path)
 
 

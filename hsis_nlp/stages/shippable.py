@@ -6,7 +6,9 @@ Starting from the dense HSIS rig ``(X, W)`` the alternation
    per region and pose (region = each vertex's dominant dense handle,
    :func:`region_rigid_fit`);
 2. weights: :func:`sparse_weights` (supports by the error each candidate
-   handle removes; the previous support is kept where nothing does better);
+   handle removes: greedy at the start, add-drop swaps every ``swap_every``
+   iterations, the previous support kept where nothing does better; the
+   weights on the fixed supports in between);
 3. handles: least squares for fixed weights (affine,
    :func:`handles_given_coefficients`) or SSDR's weighted Procrustes sweep
    (rigid, :func:`rigid_handles`);
@@ -25,7 +27,11 @@ import numpy as np
 from ..bilinear import handles_given_coefficients
 from ..errors import HsisError
 from .rigid_handles import region_rigid_fit, rigid_handles
-from .sparse_weights import handle_gram, sparse_weights
+from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
+
+#: support re-choice (swaps) every this many iterations: measured on cat-poses H=10 rigid,
+#: 40 iterations, see results/shippable.md
+SWAP_EVERY = 3
 
 
 class ShippableRig(NamedTuple):
@@ -49,7 +55,7 @@ class ShippableRig(NamedTuple):
 
 
 def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4,
-                  max_iter=100, max_time=None, swaps=1, rechoose=True, progress=None,
+                  max_iter=100, max_time=None, swap_every=SWAP_EVERY, progress=None,
                   should_stop=None):
     """Alternate K-sparse weights and affine or rigid handles from a dense rig.
 
@@ -72,11 +78,10 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
     max_iter : int
     max_time : float, optional
         Seconds.
-    swaps : int
-        Swap rounds of each support re-choice.
-    rechoose : bool
-        Re-run the greedy support choice every iteration (else only swaps
-        and the previous support).
+    swap_every : int
+        Every this many iterations the supports are re-chosen (one add-drop
+        swap per vertex, :func:`swap_supports`, kept where it lowers the
+        error); in between only the weights on the supports are re-solved.
     progress : callable, optional
         ``progress(iteration, energy)``.
     should_stop : callable, optional
@@ -97,7 +102,7 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
         X = region_rigid_fit(vb, Y, np.argmax(weights, axis=1), H)
     else:
         X = np.array(handles, dtype=float)
-    sw = sparse_weights(*handle_gram(X, vb, Y), K, swaps=swaps)
+    sw = sparse_weights(*handle_gram(X, vb, Y), K, swaps=1)
     E = float(sw.energy.sum())
     hist = [E]
     for it in range(1, int(max_iter) + 1):
@@ -107,8 +112,10 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
             Xn, _ = rigid_handles(vb, Y, sw.weights, X, sweeps=1)
         else:
             Xn = handles_given_coefficients(sw.weights, vb, Y)
-        swn = sparse_weights(*handle_gram(Xn, vb, Y), K, current=sw, greedy=rechoose,
-                             swaps=swaps)
+        if (it - 1) % swap_every == 0:
+            swn = sparse_weights(*handle_gram(Xn, vb, Y), K, current=sw, greedy=False, swaps=1)
+        else:
+            swn = solve_fixed_support(Xn, vb, Y, sw)
         En = float(swn.energy.sum())
         if not En <= E:  # rounding at convergence: keep the better point
             break

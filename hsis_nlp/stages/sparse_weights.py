@@ -95,6 +95,52 @@ def handle_gram(handles, vb, Y):
     return gram(vertex_matrices(handles, vb), Y)
 
 
+def support_gram(handles, vb, Y, support):
+    """:func:`gram` restricted to each vertex's support.
+
+    Parameters
+    ----------
+    handles : (12P, H) float array
+    vb : (N, 4) float array
+    Y : (N, 3P) float array
+    support : (N, K) int array
+
+    Returns
+    -------
+    Qs : (N, K, K) float array
+    qs : (N, K) float array
+    c : (N,) float array
+    """
+    Gs = np.take_along_axis(vertex_matrices(handles, vb), support[:, None, :], axis=2)
+    return gram(Gs, Y)
+
+
+def solve_fixed_support(handles, vb, Y, current):
+    """The weight QP on ``current.support`` for new handles (no support change).
+
+    Parameters
+    ----------
+    handles : (12P, H) float array
+    vb : (N, 4) float array
+    Y : (N, 3P) float array
+    current : SparseWeights
+        Supports and warm-start weights.
+
+    Returns
+    -------
+    SparseWeights
+    """
+    S = current.support
+    N, K = S.shape
+    H = handles.shape[1]
+    Qs, qs, c = support_gram(handles, vb, Y, S)
+    if K == 1:
+        u = np.ones((N, 1))
+    else:
+        u, _, _ = solve_weights_gram(Qs, qs, w0=np.take_along_axis(current.weights, S, axis=1))
+    return SparseWeights(support_weights(S, u, H), S, _energy(Qs, qs, c, u))
+
+
 def _energy(Qs, qs, c, ws):
     """``w^T Q w - 2 q^T w + c`` over any leading batch shape."""
     return np.einsum("...h,...hk,...k->...", ws, Qs, ws) - 2 * np.einsum("...h,...h->...", qs, ws) + c
