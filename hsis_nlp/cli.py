@@ -194,6 +194,8 @@ def _skin_options(parser):
                         help="handles that rotate and translate only (det +1, no shear), "
                         "as glTF joints and game engines take them")
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    parser.add_argument("--no-pictures", action="store_true",
+                        help="skip the pictures (regions.png, error.png, per_pose.png)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
 
 
@@ -204,7 +206,9 @@ def _skin_arguments(parser):
     parser.add_argument("-o", "--out", required=True, metavar="OUT",
                         help="output folder: rig.npz, report.json (and poses/)")
     parser.add_argument("--write-poses", action="store_true",
-                        help="also write the reconstructed poses as OBJ files in OUT/poses/")
+                        help="also write the reconstructed poses as OBJ files in OUT/poses/, "
+                        "named like the pose files given, each a copy of the rest OBJ "
+                        "(texture coordinates, materials, skinned normals) with new positions")
     parser.add_argument("--save-problems", metavar="DIR",
                         help="save the stage problems solved as problem files in DIR")
     _skin_options(parser)
@@ -277,10 +281,7 @@ def _check_skin_outputs(args, out_dir, anim):
 
     inputs = list(anim.paths) if hasattr(anim, "paths") else []
     out = OutputDir(out_dir, "-o", inputs=inputs)
-    names = ["rig.npz", "rig.glb", "report.json"]
-    if getattr(args, "write_poses", False):
-        names += [f"poses/{n}" for n in _pose_file_names(anim.poses.shape[0])]
-    out.check(names)
+    out.check(_skin_output_names(args, anim))
     pout = None
     if getattr(args, "save_problems", None):
         pout = OutputDir(args.save_problems, "--save-problems", inputs=inputs)
@@ -288,6 +289,21 @@ def _check_skin_outputs(args, out_dir, anim):
         stems += _shippable_problem_stems(args, *anim.poses.shape[:2])
         pout.check([stem + ext for stem in stems for ext in (".json", ".npz")])
     return out, pout
+
+
+def _skin_output_names(args, anim):
+    """Every file a skin run writes in OUT (relative names)."""
+    from .pose_files import pose_file_names
+
+    names = ["rig.npz", "rig.glb", "report.json"]
+    if getattr(args, "write_poses", False):
+        names += [f"poses/{n}" for n in pose_file_names(getattr(anim, "pose_paths", None),
+                                                        anim.poses.shape[0])]
+    if not getattr(args, "no_pictures", False):
+        from .pictures import NAMES
+
+        names += list(NAMES)
+    return names
 
 
 def _pose_file_names(n_poses):
@@ -318,15 +334,17 @@ def _gltf_line(out_dir, report):
             + ")\n")
 
 
-def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=None):
+def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=None, anim=None):
     """Run the pipeline, then write rig.npz, rig.glb (when glTF can hold the rig; see
-    hsis_nlp.export) and report.json (and poses/) into ``out`` together.
+    hsis_nlp.export), report.json, the pictures (and poses/) into ``out`` together.
 
     ``out`` and ``problems_out`` are the :class:`~hsis_nlp.output.OutputDir` of
-    OUT and of ``--save-problems`` (None: none), checked before the work.
+    OUT and of ``--save-problems`` (None: none), checked before the work;
+    ``anim`` the loaded Animation (pose file names, the rest file). Returns the
+    rig, the report and the names written in OUT.
     """
     from .pipeline import skin
-    from .rig import save_rig, write_obj_sequence
+    from .rig import save_rig
 
     problems = [] if problems_out is not None else None
     rig, report = skin(
@@ -345,11 +363,20 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
         if gltf is not None:
             b.write_bytes("rig.glb", gltf)
         if getattr(args, "write_poses", False):
-            recon = rig.reconstruct(rest)
-            for name, pose in zip(_pose_file_names(len(recon)), recon):
-                write_obj_sequence(b.path(f"poses/{name}").parent, pose[None], faces,
-                                   names=[b.path(f"poses/{name}").name])
+            from .pose_files import pose_file_names, write_pose_files
+
+            names = pose_file_names(getattr(anim, "pose_paths", None), len(poses))
+            _, kept = write_pose_files(lambda n: b.path(f"poses/{n}"), rig, rest, faces,
+                                       rest_path=getattr(anim, "rest_path", None),
+                                       names=names)
+            report["written_poses"] = {"files": names, "kept": kept}
+        if not getattr(args, "no_pictures", False):
+            from .pictures import write_pictures
+
+            write_pictures(b.path, rest, faces, rig, poses,
+                           names=_pose_names(anim, len(poses))[0] if anim is not None else None)
         b.write_text("report.json", json.dumps(report, indent=1, default=str))
+        out_written = list(b.staged)
     if gltf is None and out.owns("rig.glb"):  # an earlier run's, of another rig
         (out.path / "rig.glb").unlink()
     if problems:
@@ -361,7 +388,22 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
                              provenance={"command": "hsis skin", **(pose_sources or {})})
             written += [m.name, m.with_suffix(".npz").name]
         problems_out.adopt(written)
-    return rig, report
+    return rig, report, out_written
+
+
+def _say_written(out_dir, written, report, out):
+    """Tell the user every file written into out_dir (names relative to it)."""
+    out_dir = Path(out_dir)
+    top = [n for n in written if "/" not in n and n != "rig.glb"]  # rig.glb: _gltf_line
+    order = ["rig.npz", "report.json", "regions.png", "error.png", "per_pose.png"]
+    top = [n for n in order if n in top] + sorted(n for n in top if n not in order)
+    out.write(f"wrote {out_dir}/: {', '.join(top)}\n")
+    wp = report.get("written_poses")
+    if wp:
+        f = wp["files"]
+        span = f[0] if len(f) == 1 else f"{f[0]} ... {f[-1]}"
+        keep = f"; kept from the rest mesh: {', '.join(wp['kept'])}" if wp["kept"] else ""
+        out.write(f"wrote {out_dir / 'poses'}/: {len(f)} OBJ files, {span}{keep}\n")
 
 
 @register("skin", "recover an LBS rig (handles and weights) from an animation", _skin_arguments)
@@ -376,10 +418,11 @@ def _skin(args):
     anim = load_animation(args.rest, _poses_spec(args.poses))
     rest, faces, poses = anim
     out, pout = _check_skin_outputs(args, args.out, anim)
-    _, report = _run_skin(rest, faces, poses, args, out,
-                          {"rest": str(args.rest), "poses": list(args.poses)}, pout)
+    _, report, written = _run_skin(rest, faces, poses, args, out,
+                                   {"rest": str(args.rest), "poses": list(args.poses)}, pout,
+                                   anim=anim)
     _summary_table(report, sys.stdout)
-    sys.stdout.write(f"wrote {Path(args.out) / 'rig.npz'} and {Path(args.out) / 'report.json'}\n")
+    _say_written(args.out, written, report, sys.stdout)
     sys.stdout.write(_gltf_line(args.out, report))
     return 0
 
@@ -405,14 +448,16 @@ def _demo(args):
     anim_names = (["rest.obj", "rig.npz"]
                   + [f"poses/{n}" for n in _pose_file_names(len(anim.poses))])
     anim_out.check(anim_names)
-    res_out.check(["rig.npz", "rig.glb", "report.json"])
+    res_out.check(_skin_output_names(args, anim))
     paths = write_animation(out / "animation", anim)
     anim_out.adopt(anim_names)
     sys.stdout.write(f"{anim.summary()}\nwrote the example to {out / 'animation'}\n")
     gt = evaluate(anim.rest, anim.poses, anim.rig)
-    rig, report = _run_skin(anim.rest, anim.faces, anim.poses, args, res_out,
-                            {"rest": str(paths.rest), "poses": [str(p) for p in paths.poses]})
+    rig, report, written = _run_skin(
+        anim.rest, anim.faces, anim.poses, args, res_out,
+        {"rest": str(paths.rest), "poses": [str(p) for p in paths.poses]})
     _summary_table(report, sys.stdout)
+    _say_written(out / "result", written, report, sys.stdout)
     sys.stdout.write(f"\n{'rig':<22}{'handles':>8}{'E_RMS':>12}{'max dist':>12}\n")
     sys.stdout.write(f"{'ground truth':<22}{gt['n_handles']:>8}{gt['e_rms']:>12.2e}"
                      f"{gt['max_distance']:>12.2e}\n")
@@ -461,6 +506,56 @@ def _export(args):
         f"{rig.n_poses} keyframes at {args.fps:g} fps, at most {enc.influences} "
         f"influences per vertex\n"
     )
+    return 0
+
+
+# ---------------------------------------------------------------------------
+# hsis show (pictures of any rig; see hsis_nlp.pictures)
+
+
+def _show_arguments(parser):
+    parser.add_argument("rest", metavar="REST", help="rest-pose mesh (OBJ, PLY, OFF)")
+    parser.add_argument("rig", metavar="RIG",
+                        help="rig file: .npz (hsis_nlp, Dem Bones via hsis_nlp.Rig) or SSD skin "
+                        "text (.txt)")
+    parser.add_argument("poses", metavar="POSES", nargs="*",
+                        help="the deformed poses the rig was made from (a folder, a quoted "
+                        "glob or files): adds error.png and per_pose.png")
+    parser.add_argument("-o", "--out", required=True, metavar="DIR",
+                        help="folder for regions.png (error.png, per_pose.png)")
+    parser.add_argument("--title", help="first line of every picture's title "
+                        "(default: the rig file's name)")
+
+
+@register("show", "pictures of a rig: handle regions, error per vertex and per pose",
+          _show_arguments)
+def _show(args):
+    from .mesh import load_animation, load_mesh
+    from .output import OutputDir, check_folder
+    from .pictures import NAMES, write_pictures
+    from .rig import load_rig
+
+    check_folder(args.out, "-o")
+    rig = load_rig(args.rig)
+    names = anim = None
+    if args.poses:
+        anim = load_animation(args.rest, _poses_spec(args.poses))
+        rest, faces, poses = anim
+        names = _pose_names(anim, anim.n_poses)[0]
+    else:
+        rest, faces = load_mesh(args.rest)
+        poses = None
+    inputs = [args.rest, args.rig] + [str(p) for p in getattr(anim, "pose_paths", [])]
+    out = OutputDir(args.out, "-o", inputs=inputs)
+    names_out = list(NAMES) if poses is not None else [NAMES[0]]
+    out.check(names_out)
+    with out.batch() as b:
+        write_pictures(b.path, rest, faces, rig, poses, names=names,
+                       title=args.title or Path(args.rig).name)
+        written = list(b.staged)
+    sys.stdout.write(f"wrote {out.path}/: {', '.join(written)}\n")
+    if poses is None:
+        sys.stdout.write("(give the poses too for error.png and per_pose.png)\n")
     return 0
 
 

@@ -157,9 +157,29 @@ def per_pose_e_rms(rest, gt_poses, rec_poses):
     return SCALE * np.linalg.norm(d.reshape(d.shape[0], -1), axis=1) / math.sqrt(3 * d.shape[1])
 
 
-def _distances(rest, gt_poses, rec_poses):
+def vertex_distances(rest, gt_poses, rec_poses):
+    """Distance of every vertex in every pose, in the units of E_RMS.
+
+    Parameters
+    ----------
+    rest : (N, 3) float array
+        Rest positions.
+    gt_poses : (P, N, 3) float array
+        Ground-truth deformed poses.
+    rec_poses : (P, N, 3) float array
+        Reconstructed poses.
+
+    Returns
+    -------
+    (P, N) float array
+        :math:`1000 \\, \\|\\tilde g_{i,p} - \\tilde r_{i,p}\\|_2` (see the
+        module docstring); :func:`max_distance` is its largest entry.
+    """
     d = _diff(rest, gt_poses, rec_poses)
-    return SCALE * np.linalg.norm(d, axis=2)  # (P, N)
+    return SCALE * np.linalg.norm(d, axis=2)
+
+
+
 
 
 def max_distance(rest, gt_poses, rec_poses):
@@ -183,7 +203,7 @@ def max_distance(rest, gt_poses, rec_poses):
         coordinate, so for a uniform error the distance is
         :math:`\\sqrt3 \\, E_{RMS}`.)
     """
-    return float(_distances(rest, gt_poses, rec_poses).max())
+    return float(vertex_distances(rest, gt_poses, rec_poses).max())
 
 
 def kg_distortion(gt_poses, rec_poses):
