@@ -112,13 +112,13 @@ def test_cli_show(anim, tmp_path, capsys):
     code = main(["show", str(paths.rest), str(rig_file), str(tmp_path / "anim" / "poses"),
                  "-o", str(out)])
     assert code == 0
-    assert sorted(p.name for p in out.iterdir()) == ["error.png", "per_pose.png", "regions.png"]
+    assert sorted(p.name for p in out.iterdir() if p.name != ".hsis-written.json") == ["error.png", "per_pose.png", "regions.png"]
     assert "regions.png, error.png, per_pose.png" in capsys.readouterr().out
     # SSD skin text works as well, and without poses only the regions are drawn
     txt = tmp_path / "rig.txt"
     _noisy(anim.rig).save(txt)
     assert main(["show", str(paths.rest), str(txt), "-o", str(tmp_path / "t")]) == 0
-    assert [p.name for p in (tmp_path / "t").iterdir()] == ["regions.png"]
+    assert [p.name for p in (tmp_path / "t").iterdir() if p.name != ".hsis-written.json"] == ["regions.png"]
     # a rig of another mesh: an error, nothing written
     small = make_animation(n_handles=3, n_poses=4, shape="tube", resolution=8)
     other = save_rig(tmp_path / "other.npz", small.rig)

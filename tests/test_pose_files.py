@@ -114,7 +114,7 @@ def test_cli_write_poses_keeps_names_and_says_what_it_wrote(tmp_path, capsys):
                  "--write-poses", "-q"])
     assert code == 0
     assert sorted(p.name for p in (out / "poses").iterdir()) == sorted(names)
-    assert sorted(p.name for p in out.iterdir()) == ["error.png", "per_pose.png", "poses",
+    assert sorted(p.name for p in out.iterdir() if p.name != ".hsis-written.json") == ["error.png", "per_pose.png", "poses",
                                                      "regions.png", "report.json", "rig.npz"]
     said = capsys.readouterr().out
     assert "rig.npz, report.json, regions.png, error.png, per_pose.png" in said
