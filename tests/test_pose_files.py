@@ -114,8 +114,9 @@ def test_cli_write_poses_keeps_names_and_says_what_it_wrote(tmp_path, capsys):
                  "--write-poses", "-q"])
     assert code == 0
     assert sorted(p.name for p in (out / "poses").iterdir()) == sorted(names)
-    assert sorted(p.name for p in out.iterdir() if p.name != ".hsis-written.json") == ["error.png", "per_pose.png", "poses",
-                                                     "regions.png", "report.json", "rig.npz"]
+    written = sorted(p.name for p in out.iterdir() if p.name != ".hsis-written.json")
+    assert written == ["error.png", "per_pose.png", "poses", "regions.png", "report.json",
+                       "rig.glb", "rig.npz"]
     said = capsys.readouterr().out
     assert "rig.npz, report.json, regions.png, error.png, per_pose.png" in said
     assert "poses/: 3 OBJ files, 1.obj ... 10.obj" in said
