@@ -86,14 +86,17 @@ from .rig import Rig
 MAX_INFLUENCES = 8
 
 #: a linear part with ``max |A^T A - I| <= RIGID_TOL`` and ``det A > 0`` is a rotation
-RIGID_TOL = 1e-6
+#: (written as its nearest rotation; loose enough for rigs read from text files,
+#: whose 6-7 digits leave ``A^T A - I`` near 1e-6)
+RIGID_TOL = 1e-5
 
 #: weights with ``|w| <= WEIGHT_EPS`` are left out (they move a vertex by less
 #: than float32 positions resolve); a weight below ``-WEIGHT_EPS`` is refused
 WEIGHT_EPS = 1e-8
 
-#: a row of weights may sum to ``1 +- SUM_TOL``; it is renormalised on writing
-SUM_TOL = 1e-6
+#: a row of weights may sum to ``1 +- SUM_TOL`` (text files' rounding); it is
+#: renormalised on writing
+SUM_TOL = 1e-5
 
 #: the hsis skin options that make a rig every glTF client can play exactly
 FIX_OPTIONS = "hsis skin --max-influences 4 --rigid"

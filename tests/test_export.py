@@ -43,6 +43,9 @@ def cases(rigid_anim, affine_anim, six_anim):
                            rig_with(affine_anim, 8, wild_affine(affine_anim))),
         # fewer handles than the 8 slots of two sets
         "affine_h6_k6": (six_anim.rest, six_anim.faces, rig_with(six_anim, 6)),
+        # rounded to 6 decimals, as rigs read from text files are
+        "rounded_rigid_k4": (rigid_anim.rest, rigid_anim.faces, Rig(
+            np.round(spread_weights(rigid_anim, 4), 6), np.round(rigid_anim.rig.transforms, 6))),
     }
 
 
@@ -64,6 +67,7 @@ def test_encodings(cases):
     assert enc["affine_k4"] == ("affine", 4, 1)
     assert enc["wild_affine_k8"] == ("affine", 8, 2)
     assert enc["affine_h6_k6"] == ("affine", 6, 2)
+    assert enc["rounded_rigid_k4"] == ("rigid", 4, 1)
     assert all(export_problems(rig) == [] for _, _, rig in cases.values())
 
 
@@ -95,6 +99,16 @@ def test_singular_and_dense_problems_are_all_listed(affine_anim):
     assert len(problems) == 2
     assert "singular" in problems[1] and "--rigid" in problems[1]
     assert "--max-influences 4" in problems[0]
+
+
+@pytest.mark.shared_data
+def test_the_ssdr_reference_rig_is_refused_for_its_one_reflection(shared_data):
+    from hsis_nlp.rig import load_rig
+
+    rig = load_rig(shared_data / "reference" / "cat-poses-10-ssdr.txt")
+    (problem,) = export_problems(rig)  # its weights' 7-digit rounding is accepted
+    assert "1 reflections (det < 0)" in problem and "pose 8, handle 5" in problem
+    assert "--rigid" in problem
 
 
 def test_bad_weights_are_refused(rigid_anim):
@@ -134,7 +148,7 @@ def test_bad_mesh_and_options_are_refused(cases, tmp_path):
 
 
 @pytest.mark.parametrize("name", ["rigid_k4", "rigid_k8", "affine_k4", "wild_affine_k8",
-                                  "affine_h6_k6"])
+                                  "affine_h6_k6", "rounded_rigid_k4"])
 def test_file_reproduces_every_pose_by_the_specification(cases, written, name):
     rest, _, rig = cases[name]
     doc, binary = read_glb(written[name])
