@@ -657,8 +657,9 @@ def _compare_arguments(parser):
         help="a solver option (repeatable); SOLVER is a back-end (nlopt) or a full "
         "name (nlopt:LD_MMA); without it the option goes to every solver",
     )
-    parser.add_argument("--time-limit", type=float, metavar="SECONDS",
-                        help="wall-time limit of every solve (the back-end's own option)")
+    parser.add_argument("--time-limit", type=float, default=60.0, metavar="SECONDS",
+                        help="wall-time limit of every solve, passed as the back-end's own "
+                        "option and recorded in the table (default 60; 0 for none)")
     parser.add_argument("--out", metavar="DIR",
                         help="write table.md, table.csv, results.json and one PNG per problem")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNGs")
@@ -682,6 +683,16 @@ def _compare(args):
         from .output import OutputDir
 
         out = OutputDir(args.out, "--out", inputs=args.files)
+        if not args.no_plots:
+            try:
+                import matplotlib  # noqa: F401
+            except ImportError:
+                raise HsisError("--out: the plots need matplotlib, which is not installed; "
+                                "pip install matplotlib, or give --no-plots") from None
+    if args.time_limit is not None and not args.time_limit >= 0:
+        raise HsisError(f"--time-limit: expected seconds >= 0 (0 for none), "
+                        f"got {args.time_limit}")
+    time_limit = args.time_limit or None
     problems = [load_problem(f) for f in args.files]
     if out is not None:
         from .compare import output_names, problem_label
@@ -692,14 +703,14 @@ def _compare(args):
         print(f"{row['problem']:<28} {row['solver']:<22} {row['status']:<18} "
               f"{row['seconds']:8.2f} s", file=sys.stderr)
 
-    rows = compare(problems, solvers, options, args.time_limit, progress=progress)
+    rows = compare(problems, solvers, options, time_limit, progress=progress)
     sys.stdout.write(markdown_table(rows))
     if args.out:
         import shlex
 
         cmd = " ".join(["hsis compare", *args.files, "--solvers", shlex.quote(",".join(solvers))]
                        + [f"--option {shlex.quote(o)}" for o in args.option]
-                       + ([f"--time-limit {args.time_limit:g}"] if args.time_limit else [])
+                       + [f"--time-limit {args.time_limit:g}"]
                        + [f"--out {args.out}"])
         written = write_outputs(rows, args.out, command=cmd, plots=not args.no_plots,
                                 inputs=args.files)

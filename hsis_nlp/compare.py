@@ -30,6 +30,9 @@ from .result import Status
 TIME_OPTION = {"ipopt": "max_wall_time", "nlopt": "maxtime", "alternating": "max_time",
                "barrier": "max_time"}
 
+#: seconds every solve of :func:`compare` (and ``hsis compare``) may take unless told otherwise
+DEFAULT_TIME_LIMIT = 60.0
+
 #: table columns: (key, heading)
 COLUMNS = [
     ("problem", "problem"),
@@ -43,6 +46,7 @@ COLUMNS = [
     ("iterations", "iterations"),
     ("evaluations", "evaluations"),
     ("seconds", "seconds"),
+    ("time_limit", "time limit (s)"),
 ]
 
 
@@ -222,7 +226,8 @@ def _error_row(reason):
     }
 
 
-def compare(problems, solvers, options=None, time_limit=None, progress=None, blas_threads=1):
+def compare(problems, solvers, options=None, time_limit=DEFAULT_TIME_LIMIT, progress=None,
+            blas_threads=1):
     """Every solver on every problem.
 
     Parameters
@@ -232,8 +237,11 @@ def compare(problems, solvers, options=None, time_limit=None, progress=None, bla
         Solver names or specs with inline options (:func:`parse_spec`).
     options : dict, optional
         Per back-end or per solver options (see :func:`solver_options`).
-    time_limit : float, optional
-        Wall-time limit in seconds for every solve.
+    time_limit : float or None
+        Wall-time limit in seconds for every solve (default
+        :data:`DEFAULT_TIME_LIMIT`, so that a comparison ends by itself;
+        None: none). A solver's own time option overrides it. Each row
+        records the limit that applied as ``time_limit``.
     progress : callable, optional
         ``progress(row)`` after every solve.
     blas_threads : int or None
@@ -263,6 +271,13 @@ def compare(problems, solvers, options=None, time_limit=None, progress=None, bla
                 row.update(_error_row(str(exc)))
             else:
                 row = run_one(prob, s, opts, label=label)
+                base = parse_solver(parse_spec(s)[0])[0]
+                limit = opts.get(TIME_OPTION.get(base))
+                try:
+                    row["time_limit"] = float(limit) if limit not in (None, "") else None
+                except (TypeError, ValueError):  # the back-end refused it: the row says so
+                    row["time_limit"] = None
+            row.setdefault("time_limit", None)
             rows.append(row)
             if progress is not None:
                 progress(row)
@@ -288,6 +303,8 @@ def _cell(key, v):
         return f"{v:.4f}"
     if key == "seconds":
         return f"{v:.3f}"
+    if key == "time_limit":
+        return f"{v:g}" if v > 0 else "none"
     return str(v)
 
 
