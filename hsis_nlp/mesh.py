@@ -29,9 +29,11 @@ pymeshlab returned, rather than by a second pass through pymeshlab's
 topology filters.
 """
 
+import contextlib
 import glob
 import os
 import re
+import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -160,18 +162,36 @@ def _import_pymeshlab():
     return pymeshlab
 
 
+@contextlib.contextmanager
+def _ascii_path(path):
+    """``path``, or an ASCII-named symbolic link to it while the block runs.
+
+    pymeshlab decodes file names with the locale's encoding: under ``LC_ALL=C``
+    it cannot open a file whose name is not ASCII ("File does not exists").
+    """
+    text = str(path)
+    if text.isascii():
+        yield path
+        return
+    with tempfile.TemporaryDirectory(prefix="hsis-mesh-") as d:
+        link = Path(d) / f"mesh{Path(path).suffix.lower()}"
+        os.symlink(os.path.abspath(path), link)
+        yield link
+
+
 def _pymeshlab_read(path, arg):
     """Read ``path`` with pymeshlab; return its (V, F) as float64 / int64."""
     pymeshlab = _import_pymeshlab()
     ms = pymeshlab.MeshSet()
-    try:
-        ms.load_new_mesh(str(path))
-    except Exception as err:  # pymeshlab.PyMeshLabException and kin
-        detail = " ".join(str(err).split())
-        raise MeshError(
-            f"{arg}: pymeshlab cannot read {path} ({detail}); check that the "
-            f"file is a valid {path.suffix.lower()[1:].upper()} mesh"
-        ) from None
+    with _ascii_path(path) as readable:
+        try:
+            ms.load_new_mesh(str(readable))
+        except Exception as err:  # pymeshlab.PyMeshLabException and kin
+            detail = " ".join(str(err).split())
+            raise MeshError(
+                f"{arg}: pymeshlab cannot read {path} ({detail}); check that the "
+                f"file is a valid {path.suffix.lower()[1:].upper()} mesh"
+            ) from None
     m = ms.current_mesh()
     V = np.array(m.vertex_matrix(), dtype=np.float64, order="C").reshape(-1, 3)
     F = np.array(m.face_matrix(), dtype=np.int64, order="C").reshape(-1, 3)

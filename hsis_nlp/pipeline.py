@@ -91,6 +91,10 @@ SHIPPABLE_MAX_ITER = 40
 MVES_TIME_LIMIT = 180.0
 
 
+#: largest |coordinate| accepted: squares (distances, energies) stay far from overflow
+MAX_COORDINATE = 1e100
+
+
 def check_inputs(rest, poses, faces, handles):
     """Validate the arrays and H; raise HsisError with what to do."""
     rest = np.asarray(rest, dtype=float)
@@ -114,16 +118,25 @@ def check_inputs(rest, poses, faces, handles):
     for name, a in (("rest", rest), ("poses", poses)):
         if not np.isfinite(a).all():
             raise HsisError(f"{name}: holds NaN or Inf coordinates; fix the input meshes")
+        big = float(np.abs(a).max())
+        if big > MAX_COORDINATE:
+            raise HsisError(
+                f"{name}: coordinates as large as {big:.3g}; squared distances of such "
+                f"numbers overflow double precision (beyond about {MAX_COORDINATE:.0e}): "
+                "rescale the meshes (every pose by the same factor)"
+            )
     H = int(handles)
     if H < 2:
         raise HsisError(f"handles: need at least 2 handles, got {H}")
-    if H > N:
-        raise HsisError(f"handles: {H} handles for {N} vertices; use at most {N}")
-    if H - 1 >= 3 * P:
+    # both bounds in one message: H <= N (a handle per vertex at most) and H - 1 < 3P
+    # (a flat of dimension >= 3P meets every vertex flat: degenerate)
+    h_max = min(N, 3 * P)
+    if H > h_max:
         raise HsisError(
-            f"handles: H={H} with P={P} poses: a flat of dimension H-1={H - 1} >= 3P={3 * P} "
-            f"meets every vertex flat, so the problem is degenerate; use H <= {3 * P} "
-            "or give more poses"
+            f"handles: H={H} is too many for {N} vertices and P={P} poses: H can be at most "
+            f"{h_max} here (H <= N={N}, and H <= 3P={3 * P} because a flat of dimension "
+            f"H-1 >= 3P meets every vertex flat); use H <= {h_max}"
+            + (" or give more poses" if 3 * P < N else "")
         )
     _, scale = normalisation(rest)
     if scale == 0:
@@ -184,6 +197,11 @@ def skin_options(**given):
     if opts.mves_rounds not in MVES_ROUNDS:
         raise HsisError(f"mves_rounds: expected one of {', '.join(MVES_ROUNDS)}, "
                         f"got {opts.mves_rounds!r}")
+    f = opts.outlier_fraction
+    if isinstance(f, bool) or not isinstance(f, (int, float, np.number)) or not 0 <= f < 1:
+        raise HsisError(f"outlier_fraction (--outlier-fraction): expected a fraction of the "
+                        f"flat points in [0, 1) (e.g. 0.01 for a noisy capture, 0 for none), "
+                        f"got {f!r}")
     return opts
 
 

@@ -344,12 +344,36 @@ def read_manifest(path):
     return m
 
 
+def _npz_path(manifest_path, name):
+    """The NPZ a manifest names: a plain file name in the manifest's own folder."""
+    if (not isinstance(name, str) or not name or Path(name).name != name
+            or name in (".", "..") or "\\" in name):
+        raise ProblemError(
+            f"problem file {manifest_path}: the 'npz' entry must be the name of a file "
+            f"beside the manifest (e.g. {manifest_path.stem}.npz), got {name!r}; a path "
+            "outside the manifest's folder is never read"
+        )
+    return manifest_path.with_name(name)
+
+
 def _read_npz(npz_path, manifest):
-    if not npz_path.exists():
+    if not npz_path.is_file():
         raise ProblemError(
             f"problem file: the NPZ {npz_path} named by the manifest is missing; copy it "
             "beside the manifest or save the problem again"
         )
+    with open(npz_path, "rb") as fh:
+        magic = fh.read(4)
+    if magic != b"PK\x03\x04":
+        raise ProblemError(
+            f"problem file: {npz_path} is not an NPZ archive (it starts with {magic!r}, "
+            "an NPZ with b'PK\\x03\\x04'); name the problem's .npz in the manifest, or "
+            "save the problem again"
+        )
+    arrays = manifest["arrays"]
+    if not isinstance(arrays, dict) or not all(isinstance(v, dict) for v in arrays.values()):
+        raise ProblemError(f"problem file: the manifest's 'arrays' entry must map names to "
+                           f"{{shape, dtype, sha256}}, got {type(arrays).__name__}")
     out = {}
     try:
         with np.load(npz_path, allow_pickle=False) as z:
@@ -379,6 +403,14 @@ def _read_npz(npz_path, manifest):
         meta = manifest["arrays"][k]
         if a.dtype == object:
             raise ProblemError(f"problem file: {npz_path} array {k!r} is an object array")
+        if list(a.shape) != list(meta.get("shape", a.shape)) or (
+                "dtype" in meta and np.dtype(a.dtype).str != str(meta["dtype"])):
+            raise ProblemError(
+                f"problem file: array {k!r} in {npz_path} has shape {list(a.shape)} and "
+                f"dtype {a.dtype.str}, the manifest says shape {meta.get('shape')} and dtype "
+                f"{meta.get('dtype')}; the NPZ does not belong to this manifest: save the "
+                "problem again"
+            )
         digest = array_sha256(a)
         if digest != meta.get("sha256"):
             raise ProblemError(
@@ -418,7 +450,7 @@ def load_problem(path, cache=None):
     if m.get("format") == RECIPE_FORMAT:
         return load_problem(compile_recipe(manifest_path, cache=cache))
     builder = get_builder(m["stage"])
-    npz_path = manifest_path.with_name(m["npz"])
+    npz_path = _npz_path(manifest_path, m["npz"])
     arrays = _read_npz(npz_path, m)
     inputs = {k[len(_INPUT_PREFIX):]: v for k, v in arrays.items() if k.startswith(_INPUT_PREFIX)}
     options = dict(m.get("options") or {})

@@ -128,8 +128,8 @@ def test_deterministic(small):
 
 @pytest.mark.parametrize("handles, pattern", [
     (1, "at least 2 handles"),
-    (10 ** 6, "vertices; use at most"),
-    (17, r"degenerate; use H <= 15"),
+    (10 ** 6, r"H can be at most 15 here .*; use H <= 15"),
+    (17, r"H can be at most 15 here .*; use H <= 15"),
 ])
 def test_bad_handle_counts(small, handles, pattern):
     with pytest.raises(HsisError, match=pattern):

@@ -1,0 +1,136 @@
+"""Issue 10, point 5: messages that said the wrong thing now say the right one."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hsis_nlp.cli import main
+from hsis_nlp.errors import HsisError, ProblemError
+from hsis_nlp.pipeline import skin, skin_options
+from hsis_nlp.problem_file import load_problem
+from hsis_nlp.rig import write_obj_sequence
+from hsis_nlp.synthetic import make_animation, write_animation
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = ROOT / "problems"
+
+
+@pytest.fixture(scope="module")
+def small():
+    return make_animation(n_handles=3, n_poses=4, shape="tube", resolution=8, seed=1)
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    import hsis_nlp.pipeline as pipeline
+
+    def boom(*a, **k):
+        raise AssertionError("the stages started")
+
+    monkeypatch.setattr(pipeline, "run_stages", boom)
+
+
+def test_huge_coordinates_are_an_overflow_not_a_static_animation(small):
+    with pytest.raises(HsisError) as exc:
+        skin(small.rest * 1e200, small.poses * 1e200, small.faces, handles=3)
+    msg = str(exc.value)
+    assert "coordinates as large as" in msg and "rescale" in msg and "static" not in msg
+
+
+def test_huge_coordinates_from_files(small, tmp_path, capsys, no_work):
+    (rest,) = write_obj_sequence(tmp_path, small.rest[None] * 1e200, small.faces,
+                                 names=["rest"], precision=17)
+    write_obj_sequence(tmp_path / "poses", small.poses * 1e200, small.faces, precision=17)
+    assert main(["skin", str(rest), str(tmp_path / "poses"), "-H", "3",
+                 "-o", str(tmp_path / "out"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "rest: coordinates as large as 4.32e+200" in err and "static" not in err
+
+
+def test_one_bound_for_h(small):
+    N, P = small.rest.shape[0], small.poses.shape[0]
+    assert N > 3 * P
+    msgs = []
+    for H in (N + 1, N, 3 * P + 1):
+        with pytest.raises(HsisError) as exc:
+            skin_inputs_check(small, H)
+        msgs.append(str(exc.value))
+    for m in msgs:
+        assert f"H can be at most {3 * P} here" in m and f"use H <= {3 * P}" in m
+    skin_inputs_check(small, 3 * P)  # the bound itself passes
+
+
+def skin_inputs_check(anim, H):
+    from hsis_nlp.pipeline import check_inputs
+
+    return check_inputs(anim.rest, anim.poses, anim.faces, H)
+
+
+@pytest.mark.parametrize("value", ["1.5", "-0.5", "1", "nan"])
+def test_outlier_fraction_out_of_range(small, tmp_path, capsys, no_work, value):
+    paths = write_animation(tmp_path / "a", small)
+    code = main(["skin", str(paths.rest), str(tmp_path / "a" / "poses"), "-H", "3",
+                 "-o", str(tmp_path / "out"), "-q", "--outlier-fraction", value])
+    assert code == 2
+    assert "outlier_fraction (--outlier-fraction): expected a fraction" in capsys.readouterr().err
+    with pytest.raises(HsisError, match=r"in \[0, 1\)"):
+        skin_options(outlier_fraction=float(value))
+
+
+def _copy_problem(tmp_path, stem="tube-h3-weights"):
+    import shutil
+
+    for ext in (".json", ".npz"):
+        shutil.copy(PROBLEMS / f"{stem}{ext}", tmp_path)
+    return tmp_path / f"{stem}.json"
+
+
+def _edit(path, **changes):
+    m = json.loads(path.read_text())
+    m.update(changes)
+    path.write_text(json.dumps(m))
+    return m
+
+
+@pytest.mark.parametrize("npz", ["../../../etc/passwd", "/etc/passwd", "sub/p.npz", "..", ""])
+def test_manifest_npz_outside_its_folder(tmp_path, npz):
+    p = _copy_problem(tmp_path)
+    _edit(p, npz=npz)
+    with pytest.raises(ProblemError, match="a path outside the manifest's folder is never read"):
+        load_problem(p)
+
+
+def test_manifest_npz_that_is_a_json_file(tmp_path):
+    p = _copy_problem(tmp_path)
+    (tmp_path / "other.json").write_text('{"a": 1}\n')
+    _edit(p, npz="other.json")
+    with pytest.raises(ProblemError, match=r"other.json is not an NPZ archive \(it starts with "
+                                           r"b'\{\"a\"'") as exc:
+        load_problem(p)
+    assert "object arrays" not in str(exc.value)
+
+
+def test_manifest_shape_that_disagrees_with_the_npz(tmp_path):
+    p = _copy_problem(tmp_path)
+    m = json.loads(p.read_text())
+    key = next(iter(m["arrays"]))
+    m["arrays"][key]["shape"] = [7, 7]
+    p.write_text(json.dumps(m))
+    with pytest.raises(ProblemError, match=rf"array '{key}' .* the manifest says shape \[7, 7\]"):
+        load_problem(p)
+
+
+def test_non_ascii_file_name_under_the_c_locale(small, tmp_path):
+    (path,) = write_obj_sequence(tmp_path, small.rest[None], small.faces, names=["résumé"])
+    code = ("import sys; from hsis_nlp.mesh import load_mesh; "
+            "print(load_mesh(sys.argv[1])[0].shape[0])")
+    env = dict(os.environ, LC_ALL="C", LANG="C", PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True,
+                       env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(small.rest.shape[0])
