@@ -99,7 +99,7 @@ def _run_hsis(rest, poses, faces, H, out):
         print(f"    [hsis {stage}] {message}", file=sys.stderr, flush=True)
 
     t = time.perf_counter()
-    rig, report = skin(rest, poses, faces, handles=H, progress=progress)
+    rig, report = skin(rest, faces, poses, handles=H, progress=progress)
     out["method_seconds"] = time.perf_counter() - t
     out["stages"] = {
         name: {k: v for k, v in st.items() if isinstance(v, (int, float, str, bool)) or v is None}

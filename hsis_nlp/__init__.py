@@ -14,5 +14,6 @@ from .mesh import load_animation, load_mesh, one_ring  # noqa: F401,E402
 from .rig import Rig, lbs, load_rig, save_rig, read_skin_text, write_skin_text  # noqa: F401,E402
 from .metrics import evaluate, e_rms  # noqa: F401,E402
 from .pipeline import skin  # noqa: F401,E402
+from . import pictures  # noqa: F401,E402
 from .backends import solve  # noqa: F401,E402
 from .problem_file import load_problem, save_problem  # noqa: F401,E402

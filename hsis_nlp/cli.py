@@ -348,7 +348,7 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
 
     problems = [] if problems_out is not None else None
     rig, report = skin(
-        rest, poses, faces, handles=args.handles, refine=not args.no_refine,
+        rest, faces, poses, handles=args.handles, refine=not args.no_refine,
         flat_solver=args.flat_solver, flat_options=_key_values(args.flat_option, "--flat-option"),
         outlier_fraction=args.outlier_fraction, seed=args.seed,
         progress=_progress(args.quiet), problems_out=problems, mves_rounds=args.mves_rounds,

@@ -148,6 +148,60 @@ class Animation:
         )
 
 
+def animation_arrays(animation, faces=None, poses=None, who="skin"):
+    """The ``(rest, faces, poses)`` arrays of an animation given whole or as arrays.
+
+    Parameters
+    ----------
+    animation : Animation, or (N, 3) float array
+        A loaded :class:`Animation` (or anything with ``rest``, ``faces`` and
+        ``poses`` attributes, such as a
+        :class:`~hsis_nlp.synthetic.SyntheticAnimation`), or the rest
+        positions.
+    faces : (F, 3) int array, optional
+        With rest positions: the triangles.
+    poses : (P, N, 3) float array, optional
+        With rest positions: the deformed positions.
+    who : str
+        The function asking (for messages and the deprecation warning).
+
+    Returns
+    -------
+    rest : (N, 3) array
+    faces : (F, 3) array
+    poses : (P, N, 3) array
+        As given (checked by the caller).
+
+    Warns
+    -----
+    DeprecationWarning
+        For the order ``(rest, poses, faces)`` of hsis_nlp 0.1, told apart by
+        the shapes (poses have three axes, faces two); it still works.
+    """
+    if all(hasattr(animation, k) for k in ("rest", "faces", "poses")):
+        if faces is not None or poses is not None:
+            raise MeshError(
+                f"{who}: an animation was given whole, and faces or poses besides; give "
+                f"either {who}(animation, ...) or {who}(rest, faces, poses, ...)"
+            )
+        return animation.rest, animation.faces, animation.poses
+    if faces is None or poses is None:
+        missing = " and ".join(n for n, v in (("faces", faces), ("poses", poses)) if v is None)
+        raise MeshError(
+            f"{who}: {missing} missing; give the animation whole, {who}(load_animation(rest_file, "
+            f"pose_files), ...), or the arrays {who}(rest (N, 3), faces (F, 3), poses (P, N, 3), ...)"
+        )
+    if np.ndim(faces) == 3 and np.ndim(poses) == 2:
+        warnings.warn(
+            f"{who}(rest, poses, faces) is the old argument order; use {who}(rest, faces, poses) "
+            f"(the order of load_animation) or {who}(animation)",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        faces, poses = poses, faces
+    return animation, faces, poses
+
+
 # ---------------------------------------------------------------------------
 # pymeshlab
 # ---------------------------------------------------------------------------

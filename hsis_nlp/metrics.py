@@ -287,14 +287,19 @@ def compression_ratio(n_vertices, n_poses, n_handles, k):
     return 3.0 * n_poses * n_vertices / (12.0 * n_poses * n_handles + n_vertices * k)
 
 
-def evaluate(rest, poses, rig, weight_tol=0.0):
+def evaluate(rest, poses, rig=None, weight_tol=0.0):
     """Every metric of a rig on an animation, as a JSON-ready dict.
+
+    ``evaluate(anim, rig)`` with a loaded animation, or
+    ``evaluate(rest, poses, rig)`` with its arrays (the order of
+    :func:`~hsis_nlp.mesh.load_animation` less the faces).
 
     Parameters
     ----------
-    rest : (N, 3) float array
-        Rest positions.
-    poses : (P, N, 3) float array
+    rest : (N, 3) float array, or Animation
+        Rest positions, or an animation with ``rest`` and ``poses`` (then the
+        rig is the second argument).
+    poses : (P, N, 3) float array, or Rig
         Ground-truth deformed poses (the rest pose is not one of them).
     rig : Rig
         A rig with N vertices and P poses.
@@ -318,8 +323,11 @@ def evaluate(rest, poses, rig, weight_tol=0.0):
     MeshError
         Bad rest or pose arrays.
     """
+    if rig is None and isinstance(poses, Rig) and hasattr(rest, "poses"):
+        rest, poses, rig = rest.rest, rest.poses, poses
     if not isinstance(rig, Rig):
-        raise RigError(f"evaluate: rig must be a Rig, got {type(rig).__name__}")
+        raise RigError(f"evaluate: rig must be a Rig, got {type(rig).__name__}; call "
+                       "evaluate(anim, rig) or evaluate(rest, poses, rig)")
     rest = _as_points("rest", rest)
     poses = _as_poses("poses", poses, rest.shape[0])
     N, P = rest.shape[0], poses.shape[0]

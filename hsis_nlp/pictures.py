@@ -284,16 +284,14 @@ class _View:
         Vertex positions in output pixels.
     """
 
-    def __init__(self, rest, faces, normals, view, height, ss=2):
+    def __init__(self, rest, faces, normals, view, scale, rows, ss=2):
         self.name, rot = view
         u, v, depth = (rest @ rot.T).T
         lo_u, hi_u, lo_v, hi_v = u.min(), u.max(), v.min(), v.max()
-        span = max(hi_u - lo_u, hi_v - lo_v, 1e-300)
-        scale = (height - 8) / max(hi_v - lo_v, 0.3 * span)  # output pixels per unit
-        rows = height
         cols = int(np.ceil((hi_u - lo_u) * scale)) + 8
         self.shape = (rows, cols)
-        self.scr = np.column_stack([(u - lo_u) * scale + 4, (hi_v - v) * scale + 4])
+        top = 0.5 * (rows - (hi_v - lo_v) * scale)  # centred vertically
+        self.scr = np.column_stack([(u - lo_u) * scale + 4, (hi_v - v) * scale + top])
         R, C = rows * ss, cols * ss
         tri, bary = _raster(self.scr * ss, depth, faces, (R, C))
         n_dot = np.abs(normals @ rot[2])
@@ -349,10 +347,23 @@ class _View:
         return out
 
 
-def _render(rest, faces, height=520):
-    """Both views of the mesh: a list of :class:`_View`."""
+def _render(rest, faces, height=520, width=1400):
+    """Both views of the mesh at one scale: a list of :class:`_View`.
+
+    The scale (pixels per unit) is the largest at which every view is at
+    most ``height`` pixels high and all of them side by side at most
+    ``width`` pixels wide.
+    """
     normals = _vertex_normals(rest, faces)
-    return [_View(rest, faces, normals, v, height) for v in views(rest)]
+    vs = views(rest)
+    ext = []
+    for _, rot in vs:
+        p = rest @ rot.T
+        ext.append(p.max(axis=0)[:2] - p.min(axis=0)[:2])
+    ext = np.maximum(np.array(ext), 1e-12 * max(float(np.max(ext)), 1e-300))
+    scale = min((height - 8) / ext[:, 1].max(), (width - 8 * len(vs)) / ext[:, 0].sum())
+    rows = int(np.ceil(ext[:, 1].max() * scale)) + 8
+    return [_View(rest, faces, normals, v, scale, rows) for v in vs]
 
 
 def _figure(vs, extra_width=0.0, title_lines=2):
@@ -360,7 +371,7 @@ def _figure(vs, extra_width=0.0, title_lines=2):
     Figure, FigureCanvasAgg = _matplotlib()
     gap = 20
     width_px = sum(v.shape[1] for v in vs) + gap * (len(vs) + 1) + extra_width
-    height_px = vs[0].shape[0] + 22 * title_lines + 30
+    height_px = max(vs[0].shape[0], 200) + 22 * title_lines + 30
     fig = Figure(figsize=(max(width_px, 600) / _DPI, height_px / _DPI), dpi=_DPI,
                  facecolor=_BACKGROUND)
     FigureCanvasAgg(fig)
@@ -512,7 +523,7 @@ def error_picture(path, rest, faces, distances, title=None, _views=None):
     norm = Normalize(0.0, top)
     cmap = colormaps["inferno"]
     vs = _views or _render(rest, faces)
-    fig, axes, right = _figure(vs, extra_width=110)
+    fig, axes, right = _figure(vs, extra_width=150)
     for view, ax in zip(vs, axes):
         val = view.value(faces, d)
         # the darkest end of the map is lifted a little so that shading still shows shape

@@ -36,7 +36,7 @@ from .backends import solve
 from .bilinear import flat_coordinates, orthonormal_gauge, vertex_matrices
 from .errors import HsisError
 from .metrics import evaluate
-from .mesh import one_ring
+from .mesh import animation_arrays, one_ring
 from .normalised import normalisation, transforms_to_input_units
 from .result import Status
 from .rig import Rig
@@ -511,18 +511,25 @@ def run_stages(inputs, options, log, stages=STAGES):
     return values, entries
 
 
-def skin(rest, poses, faces, handles=10, *, progress=None, problems_out=None, blas_threads=1,
-         **options):
+def skin(animation, faces=None, poses=None, handles=10, *, progress=None, problems_out=None,
+         blas_threads=1, **options):
     """Inverse LBS: recover a rig with ``handles`` affine handles from an animation.
+
+    ``skin(anim, handles=10)`` with ``anim = load_animation(rest_file, poses)``,
+    or ``skin(rest, faces, poses, handles=10)`` with the arrays in the same
+    order as :func:`~hsis_nlp.mesh.load_animation` returns them. (The old
+    order ``skin(rest, poses, faces)`` still works, with a
+    DeprecationWarning; :func:`~hsis_nlp.mesh.animation_arrays`.)
 
     Parameters
     ----------
-    rest : (N, 3) float array
-        Rest positions.
-    poses : (P, N, 3) float array
-        Deformed positions, same vertex order.
-    faces : (F, 3) int array
-        Triangles of the rest mesh (for the one-ring).
+    animation : Animation, or (N, 3) float array
+        A loaded animation (``rest``, ``faces``, ``poses``), or the rest
+        positions.
+    faces : (F, 3) int array, optional
+        With rest positions: the triangles of the rest mesh (for the one-ring).
+    poses : (P, N, 3) float array, optional
+        With rest positions: the deformed positions, same vertex order.
     handles : int
         Number of handles H.
     progress : callable, optional
@@ -580,6 +587,7 @@ def skin(rest, poses, faces, handles=10, *, progress=None, problems_out=None, bl
         JSON-ready: per-stage seconds, objectives, solver statuses, E_RMS, max
         error, flat lower bound, compression ratio, options and versions.
     """
+    rest, faces, poses = animation_arrays(animation, faces, poses, "skin")
     opts = skin_options(handles=handles, **options)
     with limited_threads(blas_threads):
         t_all = time.perf_counter()

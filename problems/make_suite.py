@@ -155,7 +155,7 @@ def _run(args):
         anim = make_animation(**kw)
         probs = []
         t = time.perf_counter()
-        _, report = skin(anim.rest, anim.poses, anim.faces, handles=kw["n_handles"],
+        _, report = skin(anim, handles=kw["n_handles"],
                          problems_out=probs, **extra)
         print(f"{case}: {anim.summary()}; skin E_RMS {report['e_rms']:.4f} "
               f"({time.perf_counter() - t:.1f} s)")

@@ -78,7 +78,7 @@ def _synthetic_problems():
     anim = make_animation(n_handles=3, n_poses=2, shape="tube", resolution=6, noise=0.001,
                           seed=5)
     probs = []
-    skin(anim.rest, anim.poses, anim.faces, handles=3, refine=False, problems_out=probs)
+    skin(anim, handles=3, refine=False, problems_out=probs)
     return {p.stage: p for p in probs}
 
 

@@ -19,7 +19,7 @@ def small():
 
 @pytest.fixture(scope="module")
 def skinned(small):
-    return skin(small.rest, small.poses, small.faces, handles=4,
+    return skin(small, handles=4,
                 flat_options={"max_iter": 3000, "tol": 1e-14})
 
 
@@ -51,8 +51,8 @@ def test_report_contents(skinned):
 
 def test_refinement_does_not_increase_the_error(small):
     kw = dict(handles=3, flat_options={"max_iter": 30})
-    _, plain = skin(small.rest, small.poses, small.faces, refine=False, **kw)
-    _, refined = skin(small.rest, small.poses, small.faces, refine=True, **kw)
+    _, plain = skin(small, refine=False, **kw)
+    _, refined = skin(small, refine=True, **kw)
     assert refined["e_rms"] <= plain["e_rms"] + 1e-12
     assert "refine" not in plain["stages"]
 
@@ -61,8 +61,8 @@ def test_mves_time_limit_is_a_warning_and_the_rig_stays_exact_on_the_flat():
     anim = make_animation(n_handles=6, n_poses=6, shape="creature", resolution=14, seed=4,
                           noise=1e-3)
     kw = dict(handles=6, refine=False, flat_options={"max_iter": 30})
-    _, full = skin(anim.rest, anim.poses, anim.faces, **kw)
-    _, cut = skin(anim.rest, anim.poses, anim.faces, mves_time_limit=0.0, **kw)
+    _, full = skin(anim, **kw)
+    _, cut = skin(anim, mves_time_limit=0.0, **kw)
     assert full["stages"]["mves"]["complete"] and not full["warnings"]
     assert not cut["stages"]["mves"]["complete"]
     assert any("mves: time limit" in w and "enlarged" in w for w in cut["warnings"])
@@ -76,8 +76,8 @@ def test_mves_round_solvers_agree_and_the_last_solve_is_ipopt():
     anim = make_animation(n_handles=6, n_poses=6, shape="creature", resolution=14, seed=4,
                           noise=1e-3)
     kw = dict(handles=6, refine=False, flat_options={"max_iter": 30})
-    _, fast = skin(anim.rest, anim.poses, anim.faces, **kw)
-    _, pure = skin(anim.rest, anim.poses, anim.faces, mves_rounds="ipopt", **kw)
+    _, fast = skin(anim, **kw)
+    _, pure = skin(anim, mves_rounds="ipopt", **kw)
     mf, mp = fast["stages"]["mves"], pure["stages"]["mves"]
     assert mf["complete"] and mp["complete"]
     assert mf["round_solver"] == "barrier" and mf["barrier_iterations"] > 0
@@ -93,7 +93,7 @@ def test_mves_round_solvers_agree_and_the_last_solve_is_ipopt():
     # a local minimum of a non-convex problem: volumes close, not equal
     assert abs(mf["log_volume"] - mp["log_volume"]) < 0.5
     with pytest.raises(HsisError, match="mves_rounds: expected one of barrier, ipopt"):
-        skin(anim.rest, anim.poses, anim.faces, mves_rounds="simplex", **kw)
+        skin(anim, mves_rounds="simplex", **kw)
 
 
 def test_mves_round_keeps_the_barrier_point_of_a_time_limit(monkeypatch):
@@ -120,8 +120,8 @@ def test_mves_round_keeps_the_barrier_point_of_a_time_limit(monkeypatch):
 
 def test_deterministic(small):
     kw = dict(handles=3, flat_options={"max_iter": 20}, refine_max_iter=3)
-    a, _ = skin(small.rest, small.poses, small.faces, **kw)
-    b, _ = skin(small.rest, small.poses, small.faces, **kw)
+    a, _ = skin(small, **kw)
+    b, _ = skin(small, **kw)
     np.testing.assert_array_equal(a.weights, b.weights)
     np.testing.assert_array_equal(a.transforms, b.transforms)
 
@@ -133,22 +133,22 @@ def test_deterministic(small):
 ])
 def test_bad_handle_counts(small, handles, pattern):
     with pytest.raises(HsisError, match=pattern):
-        skin(small.rest, small.poses, small.faces, handles=handles)
+        skin(small, handles=handles)
 
 
 def test_static_animation_is_refused(small):
     poses = np.repeat(small.rest[None], 3, axis=0)
     with pytest.raises(HsisError, match="static animation"):
-        skin(small.rest, poses, small.faces, handles=3)
+        skin(small.rest, small.faces, poses, handles=3)
 
 
 def test_nan_and_shape_errors(small):
     poses = small.poses.copy()
     poses[0, 5, 1] = np.nan
     with pytest.raises(HsisError, match="NaN"):
-        skin(small.rest, poses, small.faces, handles=3)
+        skin(small.rest, small.faces, poses, handles=3)
     with pytest.raises(HsisError, match="same vertices"):
-        skin(small.rest, small.poses[:, :-1], small.faces, handles=3)
+        skin(small.rest, small.faces, small.poses[:, :-1], handles=3)
 
 
 def test_cli_skin_writes_rig_and_report(tmp_path, small, capsys):
@@ -182,7 +182,7 @@ def test_skin_and_the_recipes_start_from_the_same_flat(small):
     from hsis_nlp.problem_file import flat_problem_from_animation
 
     probs = []
-    skin(small.rest, small.poses, small.faces, handles=3, refine=False,
+    skin(small, handles=3, refine=False,
          flat_options={"max_iter": 2}, problems_out=probs)
     recipe = flat_problem_from_animation(small.rest, small.faces, small.poses, 3)
     np.testing.assert_array_equal(probs[0].x0, recipe.x0)
@@ -191,7 +191,7 @@ def test_skin_and_the_recipes_start_from_the_same_flat(small):
 
 def test_unknown_skin_option_names_the_closest(small):
     with pytest.raises(HsisError, match=r"unknown option 'refine_tl'; did you mean 'refine_tol'"):
-        skin(small.rest, small.poses, small.faces, handles=3, refine_tl=1e-3)
+        skin(small, handles=3, refine_tl=1e-3)
 
 
 def test_a_stage_added_to_the_sequence_is_run_and_reported(small):

@@ -10,7 +10,7 @@ from hsis_nlp.data import dataset_paths
 def test_cat_poses_10_handles_beats_published_hsis(shared_data):
     rest_path, poses_glob = dataset_paths("cat-poses")
     rest, faces, poses = load_animation(rest_path, poses_glob)
-    rig, report = skin(rest, poses, faces, handles=10)
+    rig, report = skin(rest, faces, poses, handles=10)
     # published HSIS: 6.575; target <= 3.8
     assert report["e_rms"] <= 3.8
     # the plain HSIS pipeline (before refinement) equals the flat error when the
@@ -23,7 +23,7 @@ def test_cat_poses_10_handles_beats_published_hsis(shared_data):
 def test_ground_truth_rigs_are_recovered(shared_data, name):
     rest_path, poses_glob = dataset_paths(name)
     rest, faces, poses = load_animation(rest_path, poses_glob)
-    rig, report = skin(rest, poses, faces, handles=4)
+    rig, report = skin(rest, faces, poses, handles=4)
     # synthetic 4-bone LBS rigs: target E_RMS <= 0.1
     assert report["e_rms"] <= 0.1
     assert rig.weights.min() >= 0

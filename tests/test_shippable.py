@@ -22,7 +22,7 @@ def anim():
 
 @pytest.fixture(scope="module")
 def dense(anim):
-    return skin(anim.rest, anim.poses, anim.faces, handles=6)
+    return skin(anim, handles=6)
 
 
 def _normalised(anim):
@@ -52,7 +52,7 @@ def test_alternation_is_monotone_sparse_and_rigid(anim, rigid):
 
 
 def test_skin_k4_rigid_rig(anim, dense):
-    rig, report = skin(anim.rest, anim.poses, anim.faces, handles=6, max_influences=2,
+    rig, report = skin(anim, handles=6, max_influences=2,
                        rigid=True)
     assert rig.metadata["influences"] <= 2 and rig.metadata["handle_kind"] == "rigid"
     assert report["options"]["max_influences"] == 2 and report["options"]["rigid"] is True
@@ -79,7 +79,7 @@ def test_skin_k4_rigid_rig(anim, dense):
 def test_skin_refuses_bad_max_influences(anim):
     for bad in (0, -1, 2.5, True):
         with pytest.raises(HsisError, match="max_influences"):
-            skin(anim.rest, anim.poses, anim.faces, handles=6, max_influences=bad)
+            skin(anim, handles=6, max_influences=bad)
 
 
 def test_cli_skin_writes_a_k_sparse_rigid_rig(tmp_path, anim):
