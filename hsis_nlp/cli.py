@@ -592,7 +592,7 @@ def _solve_arguments(parser):
 
 def _print_result(problem, result, ref, out):
     w = out.write
-    w(f"problem      {getattr(problem, 'source', '') or problem.name}\n")
+    w(f"problem      {problem.source or problem.name}\n")
     w(f"             {problem.describe()}\n")
     w(f"solver       {result.solver}\n")
     w(f"status       {result.status.value}   (native: {result.native_status})\n")
@@ -627,14 +627,15 @@ def _solve(args):
         from .output import check_output_file
 
         check_output_file(args.out, "--out", inputs=[args.file])
-    problem = load_problem(args.file)
+    # the solver and its options are checked before the problem is loaded
     opts = solver_options(args.solver, {args.solver: _key_values(args.option)}, args.time_limit)
+    problem = load_problem(args.file)
     result = solve(problem, parse_spec(args.solver)[0], opts)
     ref = check_reference(problem, result)
     _print_result(problem, result, ref, sys.stdout)
     if args.out:
         d = json.loads(result.to_json())
-        d["problem"] = getattr(problem, "source", None)
+        d["problem"] = problem.source
         d["stage"] = problem.stage
         d["metrics"] = problem.stage_metrics(result.x)
         d["reference_check"] = ref

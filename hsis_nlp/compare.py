@@ -21,14 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .backends import parse_solver, solve
+from .backends import check_options, parse_solver, solve, time_option
 from .errors import HsisError
 from .output import atomic_open
 from .result import Status
-
-#: the option each back-end uses for a wall-time limit (for ``time_limit``)
-TIME_OPTION = {"ipopt": "max_wall_time", "nlopt": "maxtime", "alternating": "max_time",
-               "barrier": "max_time"}
 
 #: seconds every solve of :func:`compare` (and ``hsis compare``) may take unless told otherwise
 DEFAULT_TIME_LIMIT = 60.0
@@ -106,11 +102,18 @@ def solver_options(solver, options=None, time_limit=None):
         back-end's entry is applied first, then the full name's, then the
         full spec's, then the spec's inline options.
     time_limit : float, optional
-        Seconds, set through :data:`TIME_OPTION` unless the options set it.
+        Seconds, set through the back-end's ``TIME_OPTION`` unless the
+        options set it.
 
     Returns
     -------
     dict
+
+    Raises
+    ------
+    SolverError
+        An unknown solver, or an option it does not take or of the wrong
+        type (checked here, before any solve).
     """
     name, inline = parse_spec(solver)
     base, _ = parse_solver(name)
@@ -119,8 +122,9 @@ def solver_options(solver, options=None, time_limit=None):
     for key in dict.fromkeys([base, name, solver]):
         out.update(options.get(key, {}))
     out.update(inline)
-    if time_limit is not None and TIME_OPTION.get(base) not in out:
-        out[TIME_OPTION[base]] = float(time_limit)
+    if time_limit is not None and time_option(base) not in out:
+        out[time_option(base)] = float(time_limit)
+    check_options(name, out)
     return out
 
 
@@ -130,10 +134,10 @@ def problem_label(problem):
     The recipe's stem for a compiled recipe, else the file stem, else the
     stage and name.
     """
-    recipe = ((getattr(problem, "manifest", None) or {}).get("provenance") or {}).get("recipe")
+    recipe = ((problem.manifest or {}).get("provenance") or {}).get("recipe")
     if recipe:
         return Path(recipe).stem
-    src = getattr(problem, "source", None)
+    src = problem.source
     if src:
         return Path(src).stem
     return f"{problem.stage}-{problem.name}" if problem.name else problem.stage
@@ -272,7 +276,7 @@ def compare(problems, solvers, options=None, time_limit=DEFAULT_TIME_LIMIT, prog
             else:
                 row = run_one(prob, s, opts, label=label)
                 base = parse_solver(parse_spec(s)[0])[0]
-                limit = opts.get(TIME_OPTION.get(base))
+                limit = opts.get(time_option(base))
                 try:
                     row["time_limit"] = float(limit) if limit not in (None, "") else None
                 except (TypeError, ValueError):  # the back-end refused it: the row says so

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import __version__
-from .backends import solve
+from .backends import check_options, solve, time_option
 from .bilinear import flat_coordinates, orthonormal_gauge, vertex_matrices
 from .errors import HsisError
 from .metrics import evaluate
@@ -179,8 +179,10 @@ def skin_options(**given):
     Raises
     ------
     HsisError
-        An option :class:`SkinOptions` does not have, or an ``mves_rounds``
-        that is not one of :data:`MVES_ROUNDS`.
+        An option :class:`SkinOptions` does not have, an ``mves_rounds``
+        that is not one of :data:`MVES_ROUNDS`, or a flat or MVES back-end
+        option that back-end does not take (SolverError, naming the closest
+        valid name), all before any work.
     """
     names = [f.name for f in dataclasses.fields(SkinOptions)]
     for key in given:
@@ -202,6 +204,9 @@ def skin_options(**given):
         raise HsisError(f"outlier_fraction (--outlier-fraction): expected a fraction of the "
                         f"flat points in [0, 1) (e.g. 0.01 for a noisy capture, 0 for none), "
                         f"got {f!r}")
+    check_options(opts.flat_solver, flat_options(opts))
+    if opts.mves_options:  # IPOPT's options, for every IPOPT solve of the MVES
+        check_options("ipopt", opts.mves_options)
     return opts
 
 
@@ -355,7 +360,7 @@ def closest_flat_stage(values, options, log):
     x_flat = res.x if np.isfinite(res.objective) else flat.x0
     # the chart's gauge can be ill-conditioned far from its centre: the stages below
     # work in an orthonormal basis of the same flat
-    W = orthonormal_gauge(flat.chart.to_W(x_flat))[0]
+    W = orthonormal_gauge(flat.structure.to_W(x_flat))[0]
     fm = flat.stage_metrics(x_flat)
     entry = {"initial_objective": flat.evaluate(flat.x0), **res.summary(), "e_rms": fm["e_rms"]}
     entry.pop("seconds", None)  # the solver's; the stage's is added by the runner
@@ -664,9 +669,12 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
     limit cannot run far beyond it (measured before this cap: a final IPOPT
     solve at H=30 took 290 s).
     """
-    limit = {}
-    if deadline is not None:
-        limit = {"max_time": max(deadline - time.perf_counter(), 1.0)}
+    def time_left(solver):
+        if deadline is None:
+            return {}
+        return {time_option(solver): max(deadline - time.perf_counter(), 1.0)}
+
+    limit = time_left("barrier")
     ipopt = {**MVES_IPOPT, **(MVES_LOOSE if loose else {}),
              **(MVES_WARM if lam_g0 is not None else MVES_FIRST), **(user_options or {})}
     if rounds == "barrier":
@@ -683,8 +691,8 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
         if usable:
             x0, lam_g0 = rb.x, rb.multipliers["lam_g"]
             ipopt = {**MVES_IPOPT, **MVES_WARM, **(user_options or {})}
-    if limit:
-        ipopt.setdefault("max_wall_time", max(deadline - time.perf_counter(), 1.0))
+    for key, seconds in time_left("ipopt").items():
+        ipopt.setdefault(key, seconds)
     r = solve(prob, "ipopt", ipopt, x0=x0, lam_g0=lam_g0)
     log.append(r)
     return r

@@ -33,6 +33,70 @@ class Block:
 
 
 @dataclass
+class BilinearLSQ:
+    """Structure of a closest-flat problem, for the alternating back-end.
+
+    .. math:: E(W) = \\sum_i \\min_{z_i} \\| V_i W [1; z_i] - y_i \\|^2,
+              \\quad W = [p, B]
+
+    Attributes
+    ----------
+    vb : (N, 4) float array
+        Homogeneous rest positions (``V_i = I_{3P} (x) vb_i^T``).
+    Y : (N, 3P) float array
+        Stacked deformed positions.
+    n_handles : int
+        H (W is (12P, H)).
+    chart : object
+        The problem's chart: ``chart.to_W(x)`` -> (12P, H), ``chart.to_x(W)`` -> (n,).
+    """
+
+    vb: np.ndarray
+    Y: np.ndarray
+    n_handles: int
+    chart: object
+
+    def to_W(self, x):
+        """``[p, B]`` (12P, H) of a point ``x`` (n,) of the problem."""
+        return self.chart.to_W(x)
+
+    def to_x(self, W):
+        """The point (n,) of the flat ``[p, B]`` (12P, H)."""
+        return self.chart.to_x(W)
+
+
+@dataclass
+class MvesPairs:
+    """Structure of an MVES problem on (point, facet) pairs, for the barrier back-end.
+
+    ``x = vec(At)`` (column-major, H x H) with ``At = [[A, b], [-1^T A, 1 - 1^T b]]``;
+    the constraints are ``w_ih = (At [z_i; 1])_h >= 0`` for the pairs with
+    ``facets[i, h]`` (point-major), then ``1^T At = e_H^T``.
+
+    Attributes
+    ----------
+    z : (N, k) float array
+        Points, k = H - 1.
+    facets : (N, H) bool array
+        Which pairs are constrained.
+    """
+
+    z: np.ndarray
+    facets: np.ndarray
+
+    @property
+    def n_handles(self):
+        """int: H = k + 1."""
+        return self.z.shape[1] + 1
+
+    def simplex(self, x):
+        """``(A (k, k), b (k,))`` of a point ``x`` (H*H,) of the problem."""
+        H = self.n_handles
+        At = np.asarray(x, dtype=float).reshape(H, H, order="F")
+        return At[:-1, :-1], At[:-1, -1]
+
+
+@dataclass
 class Problem:
     """A stage's NLP.
 
@@ -67,6 +131,17 @@ class Problem:
     numeric_f : callable, optional
         ``x -> f(x)`` in numpy, the same objective as ``f`` (see
         :meth:`evaluate`).
+    structure : BilinearLSQ or MvesPairs, optional
+        The problem's special form, for the back-ends that use one (each
+        back-end's ``accepts(problem)`` says which it needs).
+    callbacks : list
+        Python objects the expressions call (CasADi Callbacks), kept alive
+        with the problem.
+    manifest, reference, source : dict, dict, str
+        Set by :func:`hsis_nlp.problem_file.load_problem`: the file's
+        manifest, its reference values (or None) and the manifest's path.
+    solver_cache : dict
+        Back-ends' per-problem caches (IPOPT's built solvers).
     """
 
     stage: str
@@ -87,6 +162,12 @@ class Problem:
     name: str = ""
     hess_lag: object = None
     numeric_f: object = None
+    structure: object = None
+    callbacks: list = field(default_factory=list)
+    manifest: dict = None
+    reference: dict = None
+    source: str = None
+    solver_cache: dict = field(default_factory=dict)
 
     def __post_init__(self):
         sym = type(self.x)

@@ -502,7 +502,7 @@ def check_reference(problem, result):
         reference by more than the tolerance), and the same for ``e_rms``
         where the reference has one.
     """
-    ref = getattr(problem, "reference", None)
+    ref = problem.reference
     if not ref:
         return None
     f = float(result.objective)

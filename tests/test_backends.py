@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from _small_problems import HAND_MADE, synthetic
-from hsis_nlp.backends import solve
+from hsis_nlp.backends import BACKENDS, accepts, check_options, get_backend, solve, time_option
 from hsis_nlp.backends.nlopt import gradient_callbacks
 from hsis_nlp.errors import SolverError
 from hsis_nlp.problem import Problem
@@ -31,21 +31,16 @@ def _problem(name):
     return HAND_MADE[name]() if name in HAND_MADE else synthetic(name)
 
 
-# (problem, solver) pairs where the back-end takes the problem
-CONTRACT = [
-    (p, s)
-    for p in ["rosenbrock", "bounded_quadratic", "equality_qp", "disc", "closest_flat",
-              "mves", "weights"]
-    for s in ["ipopt", "nlopt:LD_SLSQP", "nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:LD_LBFGS",
-              "nlopt:AUGLAG", "alternating", "barrier"]
-    if not (s in ("nlopt:LD_MMA", "nlopt:LD_CCSAQ") and p in ("equality_qp", "mves", "weights"))
-    and not (s == "nlopt:LD_LBFGS" and p in ("equality_qp", "disc", "mves", "weights"))
-    and not (s == "alternating" and p != "closest_flat")
-    and not (s == "barrier" and p != "mves")
-    # MMA / CCSAQ / AUGLAG on the flat and the weights: correct but slow, covered elsewhere
-    and not (s in ("nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:AUGLAG")
-             and p in ("closest_flat", "weights"))
-]
+PROBLEMS = ["rosenbrock", "bounded_quadratic", "equality_qp", "disc", "closest_flat", "mves",
+            "weights"]
+SOLVERS = ["ipopt", "nlopt:LD_SLSQP", "nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:LD_LBFGS",
+           "nlopt:AUGLAG", "alternating", "barrier"]
+#: MMA / CCSAQ / AUGLAG on the flat and the weights: correct but slow, covered elsewhere
+SLOW = {(p, s) for p in ("closest_flat", "weights")
+        for s in ("nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:AUGLAG")}
+#: (problem, solver) pairs where the back-end takes the problem: its own accepts()
+CONTRACT = [(p, s) for p in PROBLEMS for s in SOLVERS
+            if accepts(_problem(p), s) and (p, s) not in SLOW]
 
 
 #: MMA / CCSAQ crawl along Rosenbrock's valley; AUGLAG's inner L-BFGS ends in
@@ -314,7 +309,7 @@ def test_alternating_refuses_constrained_stages():
 
 def test_alternating_warm_up_on_a_subsample_then_every_vertex():
     problem = synthetic("closest_flat")
-    n = problem.structure["vb"].shape[0]
+    n = problem.structure.vb.shape[0]
     base = {"max_iter": 30, "tol": 0.0, "warmup_min_vertices": 10}
     cold = solve(problem, "alternating", base)
     warm = solve(problem, "alternating", {**base, "warmup_fraction": 0.5, "warmup_iter": 60})
@@ -379,7 +374,7 @@ def test_barrier_reports_a_start_outside_and_limits():
     r = solve(prob, "barrier", {"max_iter": 2})
     assert r.status is Status.ITERATION_LIMIT and r.iterations == 2
     assert r.objective < prob.evaluate(prob.x0)
-    with pytest.raises(SolverError, match="bad option"):
+    with pytest.raises(SolverError, match="barrier: option tol must be a number, got 'tight'"):
         solve(prob, "barrier", {"tol": "tight"})
 
 
@@ -438,3 +433,81 @@ def test_barrier_newton_matrix_that_is_not_finite_is_numerical_trouble():
     for delta in (0.0, 1e-3):
         L, _ = _regularised_cholesky(np.array([[np.nan, 0.0], [0.0, 1.0]]), delta)
         assert L is None
+
+
+# ---------------------------------------------------------------------------
+# the declared contract: DEFAULTS, TIME_OPTION, accepts, check_options
+
+
+def test_every_backend_declares_the_contract():
+    for name in BACKENDS:
+        mod = get_backend(name)
+        assert isinstance(mod.DEFAULTS, dict)
+        assert callable(mod.accepts) and callable(mod.check_options) and callable(mod.solve)
+        algo = "LD_SLSQP" if name == "nlopt" else None
+        # the time option is an option the back-end takes
+        key = time_option(name)
+        opts = mod.check_options({key: "7.5"}, algo)
+        assert opts[key] == 7.5
+    # the capability list is the back-ends' own
+    assert accepts(synthetic("closest_flat"), "alternating")
+    assert not accepts(synthetic("mves"), "alternating")
+    assert accepts(synthetic("mves"), "barrier") and not accepts(synthetic("weights"), "barrier")
+    assert not accepts(HAND_MADE["equality_qp"](), "nlopt:LD_MMA")
+    assert accepts(HAND_MADE["equality_qp"](), "nlopt:AUGLAG")
+    assert all(accepts(_problem(p), "ipopt") for p in PROBLEMS)
+
+
+def test_a_time_limit_reaches_each_backend_through_its_declared_option():
+    from hsis_nlp.compare import solver_options
+
+    for solver, key in (("ipopt", "max_wall_time"), ("nlopt:LD_SLSQP", "maxtime"),
+                        ("alternating", "max_time"), ("barrier", "max_time")):
+        assert solver_options(solver, time_limit=3) == {key: 3.0}
+    # a time limit of almost nothing stops the flat's sweeps: the option is the one used
+    r = solve(synthetic("closest_flat"), "alternating",
+              solver_options("alternating", {"alternating": {"tol": 0}}, time_limit=1e-9))
+    assert r.status is Status.TIME_LIMIT
+
+
+@pytest.mark.parametrize("solver,options,pattern", [
+    ("alternating", {"max_itr": 3}, r"alternating: unknown option 'max_itr'; did you mean "
+                                     r"'max_iter'\?"),
+    ("alternating", {"max_iter": "abc"}, r"alternating: option max_iter must be an integer, "
+                                          r"got 'abc'"),
+    ("alternating", {"max_iter": 2.5}, "option max_iter must be an integer"),
+    ("alternating", {"extrapolate": "maybe"}, "option extrapolate must be true or false"),
+    ("barrier", {"mu_int": 1e-3}, r"barrier: unknown option 'mu_int'; did you mean 'mu_init'\?"),
+    ("barrier", {"max_iter": "many"}, "barrier: option max_iter must be an integer"),
+    ("nlopt:LD_SLSQP", {"max_eval": 3}, r"unknown option 'max_eval'; did you mean 'maxeval'\?"),
+    ("nlopt:LD_SLSQP", {"maxtime": "soon"}, "option maxtime must be a number, got 'soon'"),
+    ("ipopt", {"max_itr": 3}, r"ipopt: unknown option 'max_itr'; did you mean 'max_iter'\?"),
+    ("ipopt", {"max_iter": "abc"}, "ipopt: option max_iter must be an integer, got 'abc'"),
+    ("ipopt", {"max_iter": 2.5}, "ipopt: option max_iter must be an integer, got 2.5"),
+    ("ipopt", {"tol": "tight"}, "ipopt: option tol must be a number, got 'tight'"),
+    ("ipopt", {"mu_strategy": "adaptiv"}, r"mu_strategy must be one of monotone, adaptive, got "
+                                          r"'adaptiv'; did you mean 'adaptive'\?"),
+    ("ipopt", {"mu_strategy": 3}, "ipopt: option mu_strategy must be a string"),
+])
+def test_every_backend_refuses_unknown_options_and_wrong_types(solver, options, pattern):
+    with pytest.raises(SolverError, match=pattern):
+        check_options(solver, options)
+    # and solve() refuses them before solving, with the same words
+    problem = {"alternating": synthetic("closest_flat"),
+               "barrier": synthetic("mves")}.get(solver, HAND_MADE["rosenbrock"]())
+    if solver == "ipopt" and options == {"max_iter": 2.5}:
+        return  # (CasADi truncates it silently: check_options is what refuses it)
+    with pytest.raises(SolverError, match=pattern):
+        solve(problem, solver, options)
+
+
+def test_ipopt_options_come_from_ipopt():
+    from hsis_nlp.backends.ipopt import ipopt_options
+
+    known = ipopt_options()
+    assert len(known) > 200
+    assert known["max_iter"][0] == "integer" and known["tol"][0] == "real"
+    assert known["hessian_approximation"] == ("string", ("exact", "limited-memory"))
+    # command-line strings are converted, and casadi.* plugin options pass through
+    opts = check_options("ipopt", {"max_iter": "100", "casadi.print_time": True})
+    assert opts["max_iter"] == 100 and opts["print_level"] == 0

@@ -178,3 +178,25 @@ def test_markdown_table_marks_missing_numbers():
     rows = compare([("rb", HAND_MADE["rosenbrock"]())], ["alternating"])
     md = markdown_table(rows)
     assert "| rb | alternating | error |" in md and "n/a" in md
+
+
+@pytest.mark.parametrize("solver,option,words", [
+    ("alternating", "max_itr=3", "alternating: unknown option 'max_itr'; did you mean 'max_iter'?"),
+    ("ipopt", "max_itr=3", "ipopt: unknown option 'max_itr'; did you mean 'max_iter'?"),
+    ("ipopt", "max_iter=abc", "ipopt: option max_iter must be an integer, got 'abc'"),
+    ("nlopt:LD_LBFGS", "max_eval=3", "unknown option 'max_eval'; did you mean 'maxeval'?"),
+])
+def test_cli_solve_refuses_a_bad_option_naming_it(solver, option, words, capsys):
+    # alternating dropped typos silently (exit 0); IPOPT's own words were
+    # ".../ipopt_interface.cpp:320: No such IPOPT option" and "Assertion is_int() failed"
+    code = main(["solve", str(PROBLEMS / "tube-h3-flat.json"), "--solver", solver,
+                 "--option", option])
+    err = capsys.readouterr().err
+    assert code == 2 and words in err
+    assert ".cpp" not in err and "Traceback" not in err
+
+
+def test_compare_row_of_a_bad_option_says_which():
+    rows = compare([("rb", HAND_MADE["rosenbrock"]())], ["ipopt[max_itr=3]", "ipopt"])
+    assert rows[0]["status"] == "error" and "did you mean 'max_iter'" in rows[0]["message"]
+    assert rows[1]["status"] == "success"

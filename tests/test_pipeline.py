@@ -220,3 +220,28 @@ def test_a_stage_added_to_the_sequence_is_run_and_reported(small):
     last = pipeline.last_fit(values)
     assert last is values["test"] and not np.allclose(last.w, seen["before"])
     np.testing.assert_array_equal(seen["before"], values["weights"].w)
+
+
+@pytest.mark.parametrize("kw,pattern", [
+    (dict(flat_options={"max_itr": 400}), r"alternating: unknown option 'max_itr'; did you mean "
+                                          r"'max_iter'\?"),
+    (dict(flat_options={"max_iter": "abc"}), "alternating: option max_iter must be an integer"),
+    (dict(flat_solver="ipopt", flat_options={"tol": "x"}), "ipopt: option tol must be a number"),
+    (dict(mves_options={"mu_strategi": "adaptive"}), r"ipopt: unknown option 'mu_strategi'; "
+                                                     r"did you mean 'mu_strategy'\?"),
+])
+def test_bad_back_end_options_are_refused_before_any_work(small, kw, pattern):
+    said = []
+    with pytest.raises(HsisError, match=pattern):
+        skin(small.rest, small.poses, small.faces, handles=3,
+             progress=lambda stage, msg: said.append(stage), **kw)
+    assert said == []  # not even Stage 1 ran
+
+
+def test_cli_refuses_a_misspelt_flat_option(tmp_path, small, capsys):
+    paths = write_animation(tmp_path / "anim", small)
+    code = main(["skin", str(paths.rest), str(tmp_path / "anim" / "poses"), "-H", "3",
+                 "-o", str(tmp_path / "out"), "-q", "--flat-option", "max_itr=400"])
+    assert code == 2
+    assert "did you mean 'max_iter'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -3,6 +3,17 @@
 ``solve(problem, "ipopt")``, ``solve(problem, "nlopt:LD_SLSQP")``,
 ``solve(problem, "alternating")``: every back-end takes a Problem and returns
 a Result; not converging is a Result, not an exception.
+
+The contract of a back-end module (what :func:`accepts`, :func:`time_option`,
+:func:`check_options` and :func:`solve` here read)::
+
+    DEFAULTS = {...}                  # its options and their defaults
+    TIME_OPTION = "max_time"          # the option that limits the wall time (s)
+    def accepts(problem, algorithm=None) -> bool     # can it take this Problem?
+    def check_options(options, algorithm=None) -> dict
+        # DEFAULTS under options; SolverError naming an unknown option (and the
+        # closest valid name) or a value of the wrong type
+    def solve(problem, options=None, x0=None, algorithm=None, **warm) -> Result
 """
 
 import importlib
@@ -48,6 +59,30 @@ def get_backend(name):
         return importlib.import_module(BACKENDS[base])
     except ImportError as exc:  # pragma: no cover - depends on the install
         raise SolverError(f"solver {base!r} is not available: {exc}") from exc
+
+
+def accepts(problem, solver):
+    """True when the back-end ``solver`` (``"nlopt:LD_MMA"`` ...) can take ``problem``."""
+    base, algo = parse_solver(solver)
+    return bool(get_backend(base).accepts(problem, algo))
+
+
+def time_option(solver):
+    """The name of the option that limits ``solver``'s wall time (seconds)."""
+    return get_backend(solver).TIME_OPTION
+
+
+def check_options(solver, options):
+    """The back-end's defaults under ``options``, checked before any solve.
+
+    Raises
+    ------
+    SolverError
+        An unknown option (naming the closest valid one) or a value of the
+        wrong type.
+    """
+    base, algo = parse_solver(solver)
+    return get_backend(base).check_options(options, algo)
 
 
 def solve(problem, solver="ipopt", options=None, x0=None, **warm):

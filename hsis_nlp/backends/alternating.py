@@ -27,17 +27,30 @@ import numpy as np
 
 from ..bilinear import _flat_solve, _handles_from_rows, flat_constants, flat_energy
 from ..errors import SolverError
+from ..problem import BilinearLSQ
 from ..result import Result, Status
+from .options import check_options as _check_options
 
+#: every option and its default (see :func:`solve`)
 DEFAULTS = {"max_iter": 1000, "tol": 1e-8, "atol": 1e-15, "max_time": 600.0,
             "extrapolate": True, "warmup_fraction": 0.0, "warmup_iter": 200,
             "warmup_min_vertices": 1000, "seed": 0}
+#: the option that limits the wall time (seconds)
+TIME_OPTION = "max_time"
 
 
-def _flag(v):
-    if isinstance(v, str):
-        return v.strip().lower() in ("1", "true", "yes", "on")
-    return bool(v)
+def accepts(problem, algorithm=None):
+    """True for problems with a :class:`~hsis_nlp.problem.BilinearLSQ` structure (closest flats)."""
+    return isinstance(problem.structure, BilinearLSQ)
+
+
+def check_options(options, algorithm=None):
+    """:data:`DEFAULTS` under ``options``, checked (SolverError naming a bad option)."""
+    opts = _check_options("alternating", options, DEFAULTS)
+    if not 0.0 <= opts["warmup_fraction"] <= 1.0:
+        raise SolverError(f"alternating: warmup_fraction must be in [0, 1], got "
+                          f"{opts['warmup_fraction']}")
+    return opts
 
 
 def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=0, scale=1.0,
@@ -103,20 +116,17 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     ``callback(iteration, energy)`` is called after every sweep (warm-up
     sweeps report the subsample's energy scaled by ``N / n_sub``).
     """
-    st = getattr(problem, "structure", None)
-    if not st or st.get("kind") != "flat_bilinear_lsq":
+    if not accepts(problem):
         raise SolverError(
             f"alternating: the {problem.stage} problem has no bilinear least-squares "
             "structure; this back-end solves closest-flat problems only (use ipopt or nlopt)"
         )
-    opts = dict(DEFAULTS)
-    opts.update(options or {})
-    max_iter, tol, atol = int(opts["max_iter"]), float(opts["tol"]), float(opts["atol"])
-    max_time, extrap = float(opts["max_time"]), _flag(opts["extrapolate"])
-    frac = float(opts["warmup_fraction"])
-    if not 0.0 <= frac <= 1.0:
-        raise SolverError(f"alternating: warmup_fraction must be in [0, 1], got {frac}")
-    vb, Y, to_W, to_x = st["vb"], st["Y"], st["to_W"], st["to_x"]
+    opts = check_options(options)
+    max_iter, tol, atol = opts["max_iter"], opts["tol"], opts["atol"]
+    max_time, extrap = opts["max_time"], opts["extrapolate"]
+    frac = opts["warmup_fraction"]
+    st = problem.structure
+    vb, Y, to_W, to_x = st.vb, st.Y, st.to_W, st.to_x
     N = vb.shape[0]
     x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
     t0 = time.perf_counter()

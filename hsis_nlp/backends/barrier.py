@@ -34,20 +34,37 @@ import time
 import numpy as np
 
 from ..errors import SolverError
+from ..problem import MvesPairs
 from ..result import Result, Status
+from .options import check_options as _check_options
 
+#: every option and its default (see :func:`solve`)
 DEFAULTS = {"tol": 1e-8, "mu_init": 1e-2, "kappa": 10.0, "max_iter": 200,
             "max_time": 600.0, "tau_min": 0.99}
+#: the option that limits the wall time (seconds)
+TIME_OPTION = "max_time"
 
 
-def _structure(problem):
-    st = getattr(problem, "structure", None)
-    if not st or st.get("kind") != "mves_pairs":
-        raise SolverError(
-            f"barrier: the {problem.stage} problem is not an MVES problem; this back-end "
-            "solves MVES problems only (use ipopt or nlopt)"
-        )
-    return st
+def accepts(problem, algorithm=None):
+    """True for problems with an :class:`~hsis_nlp.problem.MvesPairs` structure (MVES)."""
+    return isinstance(problem.structure, MvesPairs)
+
+
+def check_options(options, algorithm=None):
+    """:data:`DEFAULTS` under ``options``, checked: names, types and usable values."""
+    if algorithm:
+        raise SolverError(f"barrier takes no algorithm (got barrier:{algorithm})")
+    opts = _check_options("barrier", options, DEFAULTS)
+    tol, mu0, kappa, tau_min = opts["tol"], opts["mu_init"], opts["kappa"], opts["tau_min"]
+    for name, v, ok, what in (("tol", tol, tol > 0, "a positive number"),
+                              ("mu_init", mu0, 0 < mu0 < np.inf, "a positive number"),
+                              ("kappa", kappa, kappa > 0, "a positive number"),
+                              ("tau_min", tau_min, 0 < tau_min < 1, "in (0, 1)"),
+                              ("max_iter", opts["max_iter"], opts["max_iter"] >= 0,
+                               "a count >= 0")):
+        if not ok:  # (NaN fails every comparison)
+            raise SolverError(f"barrier: {name} must be {what}, got {v}")
+    return opts
 
 
 def _theta_from_x(x, H):
@@ -74,25 +91,15 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     multipliers, which are ignored). The Result's multipliers are in the
     same convention as IPOPT's, so either can warm-start the other.
     """
-    if algorithm:
-        raise SolverError(f"barrier takes no algorithm (got barrier:{algorithm})")
-    st = _structure(problem)
-    opts = dict(DEFAULTS)
-    opts.update(options or {})
-    try:
-        tol, mu0, kappa = float(opts["tol"]), float(opts["mu_init"]), float(opts["kappa"])
-        max_iter, max_time = int(opts["max_iter"]), float(opts["max_time"])
-        tau_min = float(opts["tau_min"])
-    except (TypeError, ValueError) as exc:
-        raise SolverError(f"barrier: bad option value: {exc}") from exc
-    for name, v, ok, what in (("tol", tol, tol > 0, "a positive number"),
-                              ("mu_init", mu0, 0 < mu0 < np.inf, "a positive number"),
-                              ("kappa", kappa, kappa > 0, "a positive number"),
-                              ("tau_min", tau_min, 0 < tau_min < 1, "in (0, 1)"),
-                              ("max_iter", max_iter, max_iter >= 0, "a count >= 0")):
-        if not ok:  # (NaN fails every comparison)
-            raise SolverError(f"barrier: {name} must be {what}, got {v}")
-    z, mask = st["z"], st["facets"]
+    if not accepts(problem):
+        raise SolverError(
+            f"barrier: the {problem.stage} problem is not an MVES problem; this back-end "
+            "solves MVES problems only (use ipopt or nlopt)"
+        )
+    opts = check_options(options, algorithm)
+    tol, mu0, kappa = opts["tol"], opts["mu_init"], opts["kappa"]
+    max_iter, max_time, tau_min = opts["max_iter"], opts["max_time"], opts["tau_min"]
+    z, mask = problem.structure.z, problem.structure.facets
     N, k = z.shape
     H = k + 1
     n = k * H

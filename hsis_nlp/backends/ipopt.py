@@ -1,6 +1,22 @@
-"""IPOPT through ``casadi.nlpsol``, built once per (problem, options) and reused."""
+"""IPOPT through ``casadi.nlpsol``, built once per (problem, options) and reused.
 
+Options are IPOPT's own (``max_iter``, ``tol`` ...; the list comes from
+IPOPT itself, :func:`ipopt_options`), plus ``"casadi.*"`` keys for the
+nlpsol plugin. IPOPT refuses an unknown option or a value of the wrong kind
+when the solver is built, before any iteration; :func:`check_options` turns
+that refusal into a SolverError that names the option and the closest valid
+name, and also refuses what CasADi would pass on silently (a fractional
+value for an integer option).
+"""
+
+import contextlib
+import functools
+import io
 import json
+import os
+import re
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -11,6 +27,7 @@ from . import coerce_option
 from .. import interrupt
 from ..errors import SolverError
 from ..result import Result, Status
+from .options import closest_name, unknown_option
 
 _STATUS = {
     "Solve_Succeeded": Status.SUCCESS,
@@ -38,6 +55,109 @@ _STATUS = {
 #: defaults: quiet, and the linear solvers the PyPI wheel ships
 DEFAULTS = {"print_level": 0, "linear_solver": "mumps", "sb": "yes"}
 _LINEAR_SOLVERS = ("mumps", "spral")
+#: the option that limits the wall time (seconds)
+TIME_OPTION = "max_wall_time"
+#: options IPOPT takes but does not document
+_UNDOCUMENTED = {"sb"}
+
+
+def accepts(problem, algorithm=None):
+    """IPOPT takes every Problem (any constraints, bounds, equalities)."""
+    return not algorithm
+
+
+def _flush_c_stdout():
+    sys.stdout.flush()
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # pragma: no cover - no C library to ask
+        pass
+
+
+@functools.lru_cache(maxsize=1)
+def ipopt_options():
+    """IPOPT's options, from IPOPT's own documentation of this build.
+
+    Returns
+    -------
+    dict of str to (str, tuple of str)
+        ``name -> (kind, values)``: kind ``"integer"``, ``"real"`` or
+        ``"string"``; ``values`` the valid settings of a string option
+        (empty when any string is valid). Empty if IPOPT printed nothing.
+    """
+    x = ca.MX.sym("x")
+    opts = {"print_options_documentation": "yes", "print_options_mode": "doxygen",
+            "print_advanced_options": "yes", "print_level": 5, "sb": "yes"}
+    # IPOPT prints its documentation through CasADi, to Python's sys.stdout or to the
+    # C stdout (file descriptor 1) depending on the build: catch both
+    fd, path = tempfile.mkstemp(prefix="hsis-ipopt-options-")
+    py_out = io.StringIO()
+    _flush_c_stdout()
+    saved = os.dup(1)
+    try:
+        os.dup2(fd, 1)
+        try:
+            with contextlib.redirect_stdout(py_out):
+                ca.nlpsol("ipopt_options", "ipopt", {"x": x, "f": x ** 2},
+                          {"ipopt": opts, "print_time": False})
+        except RuntimeError:  # pragma: no cover - an IPOPT without this documentation
+            pass
+        finally:
+            _flush_c_stdout()
+            os.dup2(saved, 1)
+        with open(path) as fh:
+            text = fh.read() + py_out.getvalue()
+    finally:
+        os.close(saved)
+        os.close(fd)
+        os.unlink(path)
+    out = {}
+    for block in text.split("\\anchor OPT_")[1:]:
+        name = block.split(None, 1)[0]
+        kind = next((k for k in ("integer", "real", "string") if f"this {k} option" in block),
+                    None)
+        values = tuple(v for v in re.findall(r"^ - ([^:\s]+):", block, flags=re.M))
+        out[name] = (kind, () if "*" in values else values)
+    return out
+
+
+def check_options(options, algorithm=None):
+    """:data:`DEFAULTS` under ``options``, checked against IPOPT's own option list.
+
+    Strings are converted as from the command line (``"100"`` -> 100).
+
+    Raises
+    ------
+    SolverError
+        An option IPOPT does not know (with the closest name), a string for
+        a number, a number for a string, a fractional value for an integer,
+        or a setting a string option does not have.
+    """
+    if algorithm:
+        raise SolverError(f"ipopt takes no algorithm (got ipopt:{algorithm})")
+    given = {k: coerce_option(v) for k, v in (options or {}).items()}
+    known = ipopt_options()
+    for key, v in given.items():
+        if key.startswith("casadi.") or key in _UNDOCUMENTED or not known:
+            continue
+        if key not in known:
+            raise unknown_option("ipopt", key, known)
+        kind, values = known[key]
+        number = isinstance(v, (int, float)) and not isinstance(v, bool)
+        if kind == "integer" and not (number and float(v).is_integer()):
+            raise SolverError(f"ipopt: option {key} must be an integer, got {v!r}")
+        if kind == "real" and not number:
+            raise SolverError(f"ipopt: option {key} must be a number, got {v!r}")
+        if kind == "string" and not isinstance(v, str):
+            raise SolverError(f"ipopt: option {key} must be a string"
+                              + (f" (one of {', '.join(values)})" if values else "")
+                              + f", got {v!r}")
+        if kind == "string" and values and v not in values:
+            raise SolverError(f"ipopt: option {key} must be one of {', '.join(values)}, got "
+                              f"{v!r}{closest_name(v, values)}")
+    return {**DEFAULTS, **given}
 
 
 def build(problem, options=None):
@@ -58,7 +178,8 @@ def build(problem, options=None):
             f"use one of {', '.join(_LINEAR_SOLVERS)}"
         )
     key = json.dumps(opts, sort_keys=True, default=str)
-    cache = problem.__dict__.setdefault("_ipopt_cache", {})
+    cache = problem.solver_cache.setdefault("ipopt", {})
+    seconds = problem.solver_cache.setdefault("ipopt_build_seconds", {})
     if key not in cache:
         ipopt_opts = {k: v for k, v in opts.items() if not k.startswith("casadi.")}
         plugin = {k[len("casadi."):]: v for k, v in opts.items() if k.startswith("casadi.")}
@@ -72,9 +193,11 @@ def build(problem, options=None):
         try:
             cache[key] = ca.nlpsol("ipopt_" + problem.stage, "ipopt", problem.nlp(), plugin)
         except RuntimeError as exc:
+            # IPOPT refused an option: say which (check_options), else CasADi's words
+            check_options(options)
             raise SolverError(f"ipopt: could not build the solver: {exc}") from exc
-        problem.__dict__.setdefault("_ipopt_build_seconds", {})[key] = time.perf_counter() - t
-    return cache[key], opts, problem._ipopt_build_seconds[key]
+        seconds[key] = time.perf_counter() - t
+    return cache[key], opts, seconds[key]
 
 
 def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=None):

@@ -47,10 +47,10 @@ import time
 import casadi as ca
 import numpy as np
 
-from . import coerce_option
 from .. import interrupt
 from ..errors import SolverError
 from ..result import Result, Status
+from .options import check_options as _check_options
 
 try:  # pragma: no cover - depends on the install
     import nlopt as _nlopt
@@ -90,7 +90,10 @@ DEFAULTS = {
     "local_ftol_rel": 1e-10,
     "local_xtol_rel": 1e-10,
 }
-_ALL_OPTIONS = set(DEFAULTS) | {"stopval", "local"}
+#: options without a default: name -> type
+OPTIONAL = {"stopval": float, "local": str}
+#: the option that limits the wall time (seconds)
+TIME_OPTION = "maxtime"
 
 _CODE_NAMES = {
     1: "SUCCESS",
@@ -328,6 +331,24 @@ def _diagnose(problem, x0, split):
     return None
 
 
+def accepts(problem, algorithm=None):
+    """True when ``nlopt:algorithm`` can take the problem's constraints (see the table above)."""
+    try:
+        name, local = parse_algorithm(algorithm)
+        split = _Split(problem.lbg, problem.ubg)
+        _check_capabilities(problem, name, local, split, f"nlopt:{algorithm}")
+        _local_algorithm(name, local, split)
+    except SolverError:
+        return False
+    return True
+
+
+def check_options(options, algorithm=None):
+    """:data:`DEFAULTS` under ``options``, checked (SolverError naming a bad option)."""
+    return _check_options(f"nlopt:{algorithm}" if algorithm else "nlopt", options, DEFAULTS,
+                          OPTIONAL)
+
+
 def _check_capabilities(problem, name, local, split, solver):
     ineq, eq = ALGORITHMS[name]
     if split.m_eq and not eq:
@@ -413,15 +434,7 @@ def solve(problem, options=None, x0=None, algorithm=None):
         raise SolverError("nlopt: the nlopt package is not installed (pip install nlopt)")
     name, local = parse_algorithm(algorithm)
     solver = f"nlopt:{name}" + (f":{local}" if local else "")
-    given = {k: coerce_option(v) for k, v in (options or {}).items()}
-    unknown = sorted(set(given) - _ALL_OPTIONS)
-    if unknown:
-        raise SolverError(
-            f"{solver}: unknown option(s) {', '.join(unknown)}; known: "
-            + ", ".join(sorted(_ALL_OPTIONS))
-        )
-    opts = dict(DEFAULTS)
-    opts.update(given)
+    opts = _check_options(solver, options, DEFAULTS, OPTIONAL)
     if opts.get("local"):
         if local is not None and str(opts["local"]).upper() != local:
             raise SolverError(f"{solver}: local={opts['local']} contradicts the name {solver}")

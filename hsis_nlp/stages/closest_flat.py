@@ -21,7 +21,7 @@ import scipy.linalg
 
 from ..bilinear import flat_coordinates, orthonormal_gauge, reconstruct
 from ..errors import ProblemError
-from ..problem import Block, Problem
+from ..problem import BilinearLSQ, Block, Problem
 from .per_vertex import homogeneous, stacked_positions
 
 
@@ -176,9 +176,9 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
     Problem
         stage ``"closest_flat"``; ``x`` = chart coordinates; blocks ``p_free``,
         ``B_free``; metrics give ``e_rms`` (normalised units, as the
-        evaluator) and ``energy``. ``problem.chart`` converts to ``[p, B]``;
-        ``problem.structure`` describes the bilinear least-squares form for
-        the alternating back-end.
+        evaluator) and ``energy``. ``problem.structure`` is its
+        :class:`~hsis_nlp.problem.BilinearLSQ` form (the alternating
+        back-end's), whose ``to_W`` converts a point to ``[p, B]``.
     """
     rest = np.asarray(rest, dtype=float)
     poses = np.asarray(poses, dtype=float)
@@ -235,16 +235,8 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
         metrics=metrics,
         name=f"H={H}",
         numeric_f=lambda xv: _energy(chart.to_W(xv), vb, Y, ridge),
+        structure=BilinearLSQ(vb=vb, Y=Y, n_handles=H, chart=chart),
     )
-    prob.chart = chart
-    prob.structure = {
-        "kind": "flat_bilinear_lsq",
-        "vb": vb,
-        "Y": Y,
-        "n_handles": H,
-        "to_x": chart.to_x,
-        "to_W": chart.to_W,
-    }
     return prob
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ProblemError
-from ..problem import Block, Problem
+from ..problem import Block, MvesPairs, Problem
 
 
 class _LogAbsDetHess(ca.Callback):
@@ -334,10 +334,9 @@ def mves_problem(z, A0=None, b0=None, facets=None):
     lbg = np.concatenate([np.zeros(n_in), e])
     ubg = np.concatenate([np.full(n_in, np.inf), e])
 
-    def unpack(xv):
-        Av = xv.reshape(H, H, order="F")
-        return Av[:k, :k], Av[:k, k]
-
+    structure = MvesPairs(z=z, facets=np.ones((N, H), bool) if facets is None else facets)
+    unpack = structure.simplex
+    hess_lag = MvesHessLag(H, n_in + H)
     prob = Problem(
         stage="mves",
         x=x,
@@ -356,12 +355,10 @@ def mves_problem(z, A0=None, b0=None, facets=None):
             "min_weight": float(barycentric(*unpack(xv), z).min()),
         },
         name=f"N={N},k={k}",
+        hess_lag=hess_lag,
+        structure=structure,
+        callbacks=[lad, hess_lag],
     )
-    prob.simplex = unpack
-    prob.structure = {"kind": "mves_pairs", "z": z,
-                      "facets": np.ones((N, H), bool) if facets is None else facets}
-    prob.hess_lag = MvesHessLag(H, prob.m)
-    prob._callbacks = [lad, prob.hess_lag]  # keep the Python callbacks alive
     return prob
 
 
@@ -548,7 +545,7 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
             rows[sub] = lg[:n_in]
             lam[ws] = rows
             lam_eq = lg[n_in:]
-        A_new, b_new = prob.simplex(res.x)
+        A_new, b_new = prob.structure.simplex(res.x)
         if np.isfinite(A_new).all() and abs(np.linalg.det(A_new)) > 0:
             A, b = A_new, b_new
         w = barycentric(A, b, zk)

@@ -1,0 +1,103 @@
+"""One rule for the options of every back-end: known names, values of the right type.
+
+A back-end declares ``DEFAULTS`` (every option it takes and its default; the
+default's type is the option's type) and, for options without a default,
+``OPTIONAL`` (name -> type). :func:`check_options` merges the given options
+over the defaults, converting the strings of the command line, and refuses
+an unknown name (naming the closest known one) or a value of the wrong type,
+before any solve.
+"""
+
+import difflib
+
+from ..errors import SolverError
+
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
+_WHAT = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def closest_name(name, names):
+    """``"; did you mean 'x'?"`` for the closest of ``names`` (empty when none is close)."""
+    close = difflib.get_close_matches(str(name), sorted(names), n=1)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+def unknown_option(solver, name, names):
+    """The SolverError of an option ``name`` that ``solver`` does not take."""
+    return SolverError(f"{solver}: unknown option {name!r}{closest_name(name, names)} "
+                       f"(options: {', '.join(sorted(names))})")
+
+
+def convert(value, kind):
+    """``value`` as ``kind`` (bool, int, float or str), or raise ValueError.
+
+    Strings (from the command line) are parsed; an integral float is an int;
+    a bool is never a number.
+    """
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
+            return value.strip().lower() in _TRUE
+        raise ValueError
+    if kind is str:
+        if isinstance(value, str):
+            return value
+        raise ValueError
+    if isinstance(value, bool):
+        raise ValueError
+    if kind is int:
+        if isinstance(value, str):
+            value = value.strip()
+            try:
+                return int(value)
+            except ValueError:
+                value = float(value)
+        if isinstance(value, float) and not value.is_integer():
+            raise ValueError
+        return int(value)
+    if kind is float:
+        return float(value)
+    return value  # pragma: no cover - a type the back-end checks itself
+
+
+def check_options(solver, options, defaults, optional=None):
+    """``defaults`` under ``options``, each converted to its option's type.
+
+    Parameters
+    ----------
+    solver : str
+        The back-end's name, for the messages.
+    options : dict or None
+    defaults : dict
+        Every option with a default; the default's type is the option's.
+    optional : dict, optional
+        Options without a default: name -> type (a None value leaves one unset).
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    SolverError
+        An unknown option (with the closest known name), or a value that is
+        not of the option's type.
+    """
+    optional = optional or {}
+    names = set(defaults) | set(optional)
+    out = dict(defaults)
+    for key, value in (options or {}).items():
+        if key not in names:
+            raise unknown_option(solver, key, names)
+        kind = type(defaults[key]) if key in defaults else optional[key]
+        if value is None and key in optional:
+            out[key] = None
+            continue
+        try:
+            out[key] = convert(value, kind)
+        except (TypeError, ValueError, OverflowError):
+            raise SolverError(f"{solver}: option {key} must be {_WHAT.get(kind, kind.__name__)}, "
+                              f"got {value!r}") from None
+    return out
