@@ -276,9 +276,7 @@ def orthonormal_gauge(W):
     ``p + B z = p' + Q z'`` for ``z' = R z + c``, ``c = Q^T p``. The Gram
     matrices of the flat kernels square the conditioning of ``B``, and their
     energies (a Schur complement) lose about ``cond(B)^2`` in relative
-    precision: measured on cat-poses H=10, a flat given in the Grassmann
-    chart's gauge (``cond(B)`` 391) evaluated to E_RMS 18.78 where the same
-    flat in an orthonormal gauge has 2.87.
+    precision (a measured case is in TUNING.md).
 
     Parameters
     ----------
@@ -315,8 +313,8 @@ def _flat_solve(W, vb, Y, ridge=1e-12, constants=None):
     if gauge:
         zq = ones_z_one[1:H]
         zq -= c[:, None]
-        # R^{-1} as a matrix product (scipy's solve_triangular costs 0.2 ms of call overhead,
-        # numpy's solve with N right-hand sides 0.16 ms; 600-1200 calls per flat stage)
+        # R^{-1} as a matrix product: the triangular solves' call overhead is larger
+        # (called hundreds of times per flat stage; TUNING.md)
         ones_z_one[1:H] = np.linalg.inv(R) @ zq
     return ones_z_one, np.maximum(energy, 0.0)
 

@@ -343,6 +343,7 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
     ``anim`` the loaded Animation (pose file names, the rest file). Returns the
     rig, the report and the names written in OUT.
     """
+    from .jsonable import jsonable
     from .pipeline import skin
     from .rig import save_rig
 
@@ -375,7 +376,7 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
 
             write_pictures(b.path, rest, faces, rig, poses,
                            names=_pose_names(anim, len(poses))[0] if anim is not None else None)
-        b.write_text("report.json", json.dumps(report, indent=1, default=str))
+        b.write_text("report.json", json.dumps(jsonable(report), indent=1))
         out_written = list(b.staged)
     if gltf is None and out.owns("rig.glb"):  # an earlier run's, of another rig
         (out.path / "rig.glb").unlink()

@@ -249,7 +249,8 @@ def compare(problems, solvers, options=None, time_limit=DEFAULT_TIME_LIMIT, prog
     progress : callable, optional
         ``progress(row)`` after every solve.
     blas_threads : int or None
-        BLAS threads during the solves (threadpoolctl), 1 by default as in
+        BLAS threads during the solves (numpy's and CasADi's,
+        :func:`hsis_nlp.threads.limited_threads`), 1 by default as in
         :func:`hsis_nlp.pipeline.skin`: the products here are small and many,
         and extra threads only slow them down on a shared machine. None
         leaves the BLAS alone.
@@ -260,9 +261,9 @@ def compare(problems, solvers, options=None, time_limit=DEFAULT_TIME_LIMIT, prog
         One row per (problem, solver), problems outer (see :func:`run_one`).
     """
     if blas_threads is not None:
-        from threadpoolctl import threadpool_limits
+        from .threads import limited_threads
 
-        with threadpool_limits(limits=int(blas_threads), user_api="blas"):
+        with limited_threads(blas_threads):
             return compare(problems, solvers, options, time_limit, progress, None)
     rows = []
     for item in problems:
@@ -501,8 +502,8 @@ def write_outputs(rows, out_dir, command=None, plots=True, inputs=()):
 
 
 def _json_row(r):
-    from .result import _jsonable
+    from .jsonable import jsonable
 
-    out = {k: _jsonable(v) for k, v in r.items() if k != "history"}
+    out = jsonable({k: v for k, v in r.items() if k != "history"})
     out["history_points"] = len(r.get("history") or [])
     return out

@@ -25,7 +25,6 @@ the function and put it in :data:`STAGES` (and a field in
 
 import dataclasses
 import difflib
-import platform
 import time
 from dataclasses import dataclass
 
@@ -46,24 +45,23 @@ from .stages.per_vertex import homogeneous, per_vertex_transforms, stacked_posit
 from .stages.refine import refine as refine_fit
 from .stages.weights import solve_weights
 from .threads import limited_threads
+from .versions import versions
 
 #: default solver options of each stage (merged under the user's)
 FLAT_DEFAULTS = {
-    # 250 sweeps on a quarter of the vertices, then 10 on all (see backends/alternating);
-    # flat E_RMS on cat-poses 10 / lion-poses 10: 200 + 10 sweeps 2.926 / 2.838,
-    # 250 + 10 2.896 / 2.813, 300 + 10 2.872 / 2.796 (time about in proportion)
+    # warm-up sweeps on a quarter of the vertices, then a few on all (backends/alternating);
+    # the sweep counts trade flat E_RMS for time (see TUNING.md)
     "alternating": {"max_iter": 10, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
                     "warmup_iter": 250},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
 }
-#: the constraints are linear: IPOPT may keep their Jacobians (measured 10-15% faster)
+#: the constraints are linear: IPOPT may keep their Jacobians (faster, see TUNING.md)
 MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive",
               "jac_c_constant": "yes", "jac_d_constant": "yes"}
-#: rounds that grow the working set only need violators, not the optimum: capping them at
-#: 30 iterations measured 2.7x faster on cat-poses H=20 (176 s -> 66 s, volume as small)
+#: rounds that grow the working set only need violators, not the optimum: capped (TUNING.md)
 MVES_LOOSE = {"tol": 1e-4, "acceptable_tol": 1e-3, "max_iter": 30}
-#: first round: IPOPT from the regular initial simplex (interior); measured on cat, lion,
-#: horse H=10: 24-36 first-round iterations instead of 59-114 with the adaptive default
+#: first round: IPOPT from the regular initial simplex (interior), so a small monotone mu
+#: (fewer first-round iterations than the adaptive default, see TUNING.md)
 MVES_FIRST = {"mu_init": 1e-2, "mu_strategy": "monotone"}
 #: later rounds: from the last simplex, enlarged to be interior, with its multipliers
 MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
@@ -71,16 +69,18 @@ MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
              "mu_init": 1e-4, "mu_strategy": "monotone"}
 #: with ``mves_rounds="barrier"`` (default) the growing rounds are solved by the structured
 #: barrier back-end (loosely, like MVES_LOOSE) and each final round by it to ``tol`` before
-#: IPOPT, warm-started there, checks and finishes it (1 iteration when it agrees). Measured on
-#: the cat-poses H=10 points: MVES 3.3 s -> 0.6 s (barrier iterations 0.5-1.4 ms, IPOPT's
-#: 7-20 ms on the same working sets); H=20: 55-66 s -> 4.5 s, same log volume to 1e-3.
-#: The final barrier solve may take 300 iterations: cut at 100 on cat-poses H=25, IPOPT went
-#: on from its unconverged point for 191-220 iterations (57 s) and let 1200-1900 points out;
-#: at 300 that case took 21 s in all (looser growing rounds, 60 iterations, were no better)
+#: IPOPT, warm-started there, checks and finishes it (1 iteration when it agrees): much
+#: faster iterations on the same working sets. The final barrier solve may take 300
+#: iterations: cut earlier, IPOPT went on far longer from its unconverged point (TUNING.md)
 MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 30, "mu_init": 1e-2}
 MVES_BARRIER_WARM = {"mu_init": 1e-4}
 MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 300, "mu_init": 1e-5}
 MVES_ROUNDS = ("barrier", "ipopt")
+#: a barrier point violating the constraints by at most this is a usable start for IPOPT
+#: (its iterates are strictly feasible: more means it failed)
+BARRIER_FEASIBLE = 1e-9
+#: largest vertex motion (in normalised units) below which an animation counts as static
+STATIC_MOTION = 1e-9
 
 
 #: defaults of skin() that the command line shows too
@@ -142,7 +142,7 @@ def check_inputs(rest, poses, faces, handles):
     if scale == 0:
         raise HsisError("rest: all rest vertices coincide; the mesh is degenerate")
     motion = np.abs(poses - rest[None]).max() / scale
-    if motion < 1e-9:
+    if motion < STATIC_MOTION:
         raise HsisError(
             "poses: every pose equals the rest pose (a static animation): there is no "
             "motion to skin; check that the right pose files were given"
@@ -640,7 +640,7 @@ def _report(inputs, opts, entries, log, ev, seconds):
                                       "final": MVES_BARRIER_FINAL}
                                      if opts.mves_rounds == "barrier" else None),
         },
-        "versions": _versions(),
+        "versions": versions(),
     }
 
 
@@ -666,8 +666,7 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
     from ``x0`` as it would without it. ``log`` collects every Result. With
     a ``deadline`` (``time.perf_counter()`` seconds) each solve gets the
     time left, but at least a second: a round started before the MVES time
-    limit cannot run far beyond it (measured before this cap: a final IPOPT
-    solve at H=30 took 290 s).
+    limit cannot run far beyond it (see TUNING.md).
     """
     def time_left(solver):
         if deadline is None:
@@ -685,7 +684,7 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
         log.append(rb)
         # its iterates are strictly feasible: a point cut by a limit is a usable start
         usable = (rb.status in (Status.SUCCESS, Status.ITERATION_LIMIT, Status.TIME_LIMIT)
-                  and np.isfinite(rb.objective) and rb.constraint_violation <= 1e-9)
+                  and np.isfinite(rb.objective) and rb.constraint_violation <= BARRIER_FEASIBLE)
         if usable and loose:
             return rb
         if usable:
@@ -696,22 +695,3 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
     r = solve(prob, "ipopt", ipopt, x0=x0, lam_g0=lam_g0)
     log.append(r)
     return r
-
-
-def _versions():
-    import casadi
-    import scipy
-
-    out = {"hsis_nlp": __version__, "python": platform.python_version(),
-           "numpy": np.__version__, "scipy": scipy.__version__, "casadi": casadi.__version__}
-    try:
-        import nlopt
-        out["nlopt"] = nlopt.__version__
-    except Exception:  # pragma: no cover
-        pass
-    try:
-        from importlib.metadata import version
-        out["pymeshlab"] = version("pymeshlab")
-    except Exception:  # pragma: no cover
-        pass
-    return out

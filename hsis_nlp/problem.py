@@ -108,8 +108,8 @@ class Problem:
         Decision vector.
     f : casadi expression, scalar, or callable
         Objective; or a function of no arguments that builds it, called on
-        first use of ``problem.f`` (the closest flat's mapped objective costs
-        0.1 s to build on cat-poses, unused by the alternating back-end).
+        first use of ``problem.f`` (the closest flat's mapped objective is
+        slow to build and unused by the alternating back-end, TUNING.md).
     g : casadi expression, (m, 1)
         Constraints (may be empty).
     lbx, ubx : (n,) float arrays
@@ -256,8 +256,7 @@ class Problem:
 
         A stage may set ``numeric_f`` (``x -> float``), a numpy evaluation of
         the same objective (tested against the symbolic one): the closest
-        flat's mapped SX objective costs 0.1 s per call on cat-poses, its
-        numpy twin 3 ms.
+        flat's mapped SX objective is far slower per call (TUNING.md).
         """
         x = self._check_x(x)
         if self.numeric_f is not None:

@@ -36,7 +36,6 @@ import hashlib
 import importlib
 import json
 import os
-import platform
 import re
 import zipfile
 from pathlib import Path
@@ -45,8 +44,10 @@ import numpy as np
 
 from . import __version__
 from .errors import HsisError, ProblemError
+from .jsonable import NotJSON, jsonable
 from .normalised import normalise_animation
 from .output import atomic_open, check_folder
+from .versions import versions
 
 #: the manifest format this module writes (and the only one it reads)
 FORMAT_VERSION = 1
@@ -68,6 +69,8 @@ _INPUT_PREFIX = "inputs."
 #: default reference tolerances: ``rtol * |value| + atol``
 OBJECTIVE_RTOL, OBJECTIVE_ATOL = 1e-6, 1e-10
 E_RMS_RTOL, E_RMS_ATOL = 1e-4, 1e-6
+#: a result reaches a reference only at a point feasible to this (max-norm violation)
+FEASIBILITY_TOL = 1e-6
 
 
 def register_builder(stage, builder):
@@ -128,22 +131,14 @@ def array_sha256(a):
 
 
 def _jsonable(v, where):
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        return float(v)
-    if isinstance(v, str) or v is None:
-        return v
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(u, where) for u in v]
-    if isinstance(v, dict):
-        return {str(k): _jsonable(u, where) for k, u in v.items()}
-    raise ProblemError(
-        f"save_problem: {where} holds a {type(v).__name__} ({v!r}), which is not "
-        "JSON data; builder options must be numbers, strings, booleans, lists or dicts"
-    )
+    try:
+        return jsonable(v, strict=True)
+    except NotJSON as exc:
+        raise ProblemError(
+            f"save_problem: {where} holds a {type(exc.value).__name__} ({exc.value!r}), which "
+            "is not JSON data; builder options must be numbers, strings, booleans, lists or "
+            "dicts"
+        ) from None
 
 
 def _paths(path):
@@ -257,16 +252,8 @@ def save_problem(path, problem, reference=None, provenance=None):
             )
     prov = {
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "hsis_nlp": __version__,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
+        **versions(),
     }
-    try:
-        import casadi
-
-        prov["casadi"] = casadi.__version__
-    except ImportError:  # pragma: no cover
-        pass
     prov.update(provenance or {})
     manifest = {
         "format": FORMAT,
@@ -498,7 +485,7 @@ def check_reference(problem, result):
     dict or None
         ``objective``, ``reference``, ``tolerance``, ``difference``
         (result - reference), ``reached`` (objective <= reference +
-        tolerance and the point is feasible to 1e-6), ``better`` (below the
+        tolerance and the point is feasible to :data:`FEASIBILITY_TOL`), ``better`` (below the
         reference by more than the tolerance), and the same for ``e_rms``
         where the reference has one.
     """
@@ -512,7 +499,7 @@ def check_reference(problem, result):
         "reference": r,
         "tolerance": tol,
         "difference": f - r,
-        "reached": bool(np.isfinite(f) and f <= r + tol and result.constraint_violation <= 1e-6),
+        "reached": bool(np.isfinite(f) and f <= r + tol and result.constraint_violation <= FEASIBILITY_TOL),
         "better": bool(np.isfinite(f) and f < r - tol),
     }
     if "e_rms" in ref:

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .jsonable import jsonable
+
 
 class Status(str, enum.Enum):
     """Outcome of a solve, the same words for every back-end."""
@@ -77,6 +79,26 @@ class Result:
     history: list = field(default_factory=list)
     multipliers: dict = field(default_factory=dict)
 
+    @classmethod
+    def at(cls, problem, x, status, solver, **fields):
+        """The Result of ``solver`` at the point ``x`` of ``problem``.
+
+        ``objective`` and ``constraint_violation`` are the problem's own
+        numbers at ``x`` (:func:`point_values`); ``fields`` are the other
+        attributes (``message``, ``iterations`` ...).
+
+        Parameters
+        ----------
+        problem : Problem
+        x : (n,) float array
+        status : Status
+        solver : str
+        """
+        x = np.asarray(x, dtype=float).ravel()
+        f, violation = point_values(problem, x)
+        return cls(x=x, objective=f, constraint_violation=violation, status=status,
+                   solver=solver, **fields)
+
     @property
     def ok(self):
         """True when the status is success or acceptable."""
@@ -87,7 +109,7 @@ class Result:
         return {
             "solver": self.solver,
             "status": Status(self.status).value,
-            "native_status": _jsonable(self.native_status),
+            "native_status": jsonable(self.native_status),
             "message": self.message,
             "objective": float(self.objective),
             "constraint_violation": float(self.constraint_violation),
@@ -96,7 +118,7 @@ class Result:
             "gradient_evaluations": int(self.gradient_evaluations),
             "seconds": float(self.seconds),
             "build_seconds": float(self.build_seconds),
-            "options": {k: _jsonable(v) for k, v in self.options.items()},
+            "options": jsonable(self.options),
         }
 
     def to_json(self, include_x=True):
@@ -108,15 +130,21 @@ class Result:
         return json.dumps(d, indent=1)
 
 
-def _jsonable(v):
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (np.floating,)):
-        return float(v)
-    if isinstance(v, (str, int, float, bool)) or v is None:
-        return v
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(u) for u in v]
-    if isinstance(v, dict):
-        return {str(k): _jsonable(u) for k, u in v.items()}
-    return str(v)
+def point_values(problem, x):
+    """``(objective, constraint violation)`` of ``problem`` at ``x``, computed by the problem.
+
+    NaN and inf when the problem cannot evaluate ``x`` (a CasADi error).
+
+    Parameters
+    ----------
+    problem : Problem
+    x : (n,) float array
+
+    Returns
+    -------
+    (float, float)
+    """
+    try:
+        return problem.evaluate(x), problem.constraint_violation(x)
+    except RuntimeError:
+        return float("nan"), float("inf")

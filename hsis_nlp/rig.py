@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RigError
+from .jsonable import jsonable
 from .output import atomic_open
 
 
@@ -167,16 +168,6 @@ def _atomic_open(path, binary=False):
     return atomic_open(path, "wb" if binary else "w", error=RigError)
 
 
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
 # ---------------------------------------------------------------------------
 # .npz
 
@@ -216,7 +207,7 @@ def save_rig(path, rig):
             "use .npz (hsis_nlp's format) or .txt (SSD skin text)"
         )
     try:
-        meta = json.dumps(rig.metadata, default=_json_default, sort_keys=True)
+        meta = json.dumps(jsonable(rig.metadata, strict=True), sort_keys=True)
     except (TypeError, ValueError) as exc:
         raise RigError(
             f"save_rig: {path}: Rig.metadata must be JSON-serialisable ({exc}); "

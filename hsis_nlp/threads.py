@@ -1,13 +1,11 @@
 """A context that limits the BLAS threads of numpy and of CasADi's own OpenBLAS.
 
-The products in this package are small and many, and the machines it was
-measured on have two shared cores: there, one BLAS thread ran the flat
-stage 5x faster than OpenBLAS's default. IPOPT's MUMPS calls the OpenBLAS
-bundled with CasADi, whose second thread spun on the other core: on an MVES
-solve at H=20, 1.45 s of system time in 1.6 s, 0.30 s with one thread (the
-same wall time on an idle machine, less CPU taken from others on a busy
-one). threadpoolctl sees numpy's OpenBLAS but not CasADi's (its file name
-has another prefix), so that one is set through its own
+The products in this package are small and many: on a machine of two
+shared cores one BLAS thread is much faster than OpenBLAS's default
+(TUNING.md). IPOPT's MUMPS calls the OpenBLAS bundled with CasADi, whose
+second thread spins on the other core (system time, not wall time, see
+TUNING.md). threadpoolctl sees numpy's OpenBLAS but not CasADi's (its file
+name has another prefix), so that one is set through its own
 ``openblas_set_num_threads``.
 """
 

@@ -139,10 +139,10 @@ def main(argv=None):
     ap.add_argument("--solver", action="append",
                     help="with --refresh: run only these reference solvers")
     args = ap.parse_args(argv)
-    # one BLAS thread, as hsis skin and hsis compare use (small products, shared machine)
-    from threadpoolctl import threadpool_limits
+    # one BLAS thread (numpy's and CasADi's), as hsis skin and hsis compare use
+    from hsis_nlp.threads import limited_threads
 
-    with threadpool_limits(limits=1, user_api="blas"):
+    with limited_threads(1):
         return _run(args)
 
 

@@ -25,3 +25,17 @@ def test_limited_threads_none_leaves_everything_alone():
     before = lib.openblas_get_num_threads()
     with limited_threads(None):
         assert lib.openblas_get_num_threads() == before
+
+
+def test_compare_limits_casadi_openblas_too():
+    # compare() called threadpoolctl directly, which does not see CasADi's OpenBLAS
+    from _small_problems import HAND_MADE
+    from hsis_nlp.compare import compare
+
+    lib = _casadi_openblas()
+    before = lib.openblas_get_num_threads()
+    seen = []
+    compare([("rb", HAND_MADE["rosenbrock"]())], ["ipopt"], blas_threads=1,
+            progress=lambda row: seen.append(lib.openblas_get_num_threads()))
+    assert seen == [1]
+    assert lib.openblas_get_num_threads() == before

@@ -9,16 +9,14 @@ along the sweep direction, which removes most of ALS's slow zig-zag).
 
 ALS needs many sweeps, and early sweeps need few vertices: with
 ``warmup_fraction`` the first ``warmup_iter`` sweeps run on a fixed random
-subsample of the vertices (a quarter by default; the flat has
-``12 P H`` unknowns and each vertex gives ``3P`` equations, so a few
-thousand vertices pin it well), then the sweeps go on with every vertex
-from where the subsample left off. Measured on cat-poses H=10 (7207
-vertices, one thread, the pipeline's start): 200 sweeps on a quarter then
-40 on all reach flat E_RMS 2.899 in 0.9 s; 200 sweeps on all reach 2.830
-in 2.1 s, 100 reach 2.958 in 0.7 s. One full sweep costs about 7 ms: the
-half-steps work on the coefficients as rows (H, N) and on packed Gram
-matrices (:func:`~hsis_nlp.bilinear._augmented_gram`), with the
-per-vertex constants computed once per vertex set.
+subsample of the vertices (the flat has ``12 P H`` unknowns and each vertex
+gives ``3P`` equations, so a few thousand vertices pin it well), then the
+sweeps go on with every vertex from where the subsample left off (the
+pipeline's schedule is ``hsis_nlp.pipeline.FLAT_DEFAULTS``; its
+measurements are in TUNING.md). The half-steps work on the coefficients as
+rows (H, N) and on packed Gram matrices
+(:func:`~hsis_nlp.bilinear._augmented_gram`), with the per-vertex
+constants computed once per vertex set.
 """
 
 import time
@@ -37,6 +35,9 @@ DEFAULTS = {"max_iter": 1000, "tol": 1e-8, "atol": 1e-15, "max_time": 600.0,
             "warmup_min_vertices": 1000, "seed": 0}
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
+#: extrapolation step ``alpha`` along the sweep: start, growth on success (up to the
+#: largest), halving on failure (down to the start)
+ALPHA_START, ALPHA_GROW, ALPHA_MAX = 2.0, 1.5, 50.0
 
 
 def accepts(problem, algorithm=None):
@@ -66,7 +67,7 @@ def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=
     C, e = _flat_solve(W, vb, Y, constants=cst)  # rows [1, z, 1]: C[:H] = [1, z]^T
     E = float(e.sum())
     hist = []
-    alpha, status, message, it = 2.0, Status.ITERATION_LIMIT, "iteration limit", 0
+    alpha, status, message, it = ALPHA_START, Status.ITERATION_LIMIT, "iteration limit", 0
     for it in range(1, max_iter + 1):
         Wn = _handles_from_rows(C[:H], cst.vbT, Y)
         Cn, en = _flat_solve(Wn, vb, Y, constants=cst)
@@ -77,9 +78,9 @@ def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=
             Ee = float(ee.sum())
             if Ee < En:
                 Wn, Cn, En = We, Ce, Ee
-                alpha = min(alpha * 1.5, 50.0)
+                alpha = min(alpha * ALPHA_GROW, ALPHA_MAX)
             else:
-                alpha = max(2.0, alpha / 2)
+                alpha = max(ALPHA_START, alpha / 2)
         dec = (E - En) / max(E, 1e-300)
         if En <= E:
             W, C, E = Wn, Cn, En
@@ -160,16 +161,10 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     try:
         x = to_x(W)
     except Exception as exc:  # the flat left the chart: report, keep the start
-        return Result(x=x0, objective=problem.evaluate(x0),
-                      constraint_violation=problem.constraint_violation(x0),
-                      status=Status.ERROR, solver="alternating", message=str(exc),
-                      iterations=it, seconds=seconds, options=opts, history=hist)
-    return Result(
-        x=x,
-        objective=problem.evaluate(x),
-        constraint_violation=problem.constraint_violation(x),
-        status=status,
-        solver="alternating",
+        return Result.at(problem, x0, Status.ERROR, "alternating", message=str(exc),
+                         iterations=it, seconds=seconds, options=opts, history=hist)
+    return Result.at(
+        problem, x, status, "alternating",
         native_status=status.value,
         message=message,
         iterations=it,

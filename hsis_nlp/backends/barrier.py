@@ -17,9 +17,8 @@ and because every constraint touches one row of ``theta`` (or all rows with
 the same coefficients), ``J^T Sigma J`` is ``blockdiag(S_h) + 1 1^T (x) S_k``
 with ``S_h = sum_i Sigma_ih zh_i zh_i^T``: one (H, N) x (N, H^2) product,
 then a dense (kH, kH) Cholesky. IPOPT on the same problem factorises a
-sparse KKT system of ``n + 2m`` rows, which measured 9-20 ms per iteration on
-the cat-poses H=10 working sets (about 3000 pairs) against well under a
-millisecond here.
+sparse KKT system of ``n + 2m`` rows: an order of magnitude slower per
+iteration on the pipeline's working sets (TUNING.md).
 
 The method is IPOPT's monotone scheme without the filter: ``mu`` falls when
 the barrier problem is solved to ``kappa mu``, steps stop at the fraction
@@ -43,6 +42,21 @@ DEFAULTS = {"tol": 1e-8, "mu_init": 1e-2, "kappa": 10.0, "max_iter": 200,
             "max_time": 600.0, "tau_min": 0.99}
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
+
+#: multipliers are kept within [mu / (CLIP w), CLIP mu / w] of the central path (IPOPT's
+#: kappa_Sigma safeguard): a multiplier far off it makes the Newton matrix useless
+MULTIPLIER_CLIP = 1e10
+#: mu falls to max(mu_end, min(MU_FACTOR mu, mu ** MU_POWER)) (IPOPT's monotone rule)
+MU_FACTOR, MU_POWER = 0.2, 1.5
+#: the last mu is tol / max(MU_END_PAIRS, m): the objective is within ~ m mu of the KKT point
+MU_END_PAIRS = 10.0
+#: Armijo constant of the backtracking search on the barrier function
+ARMIJO = 1e-4
+#: the line search gives up below this step (numerical trouble)
+MIN_STEP = 1e-14
+#: inertia correction (IPOPT's): first delta, growth while small / large, decrease, bounds
+DELTA_FIRST, DELTA_GROW_SMALL, DELTA_GROW, DELTA_SHRINK = 1e-4, 100.0, 8.0, 3.0
+DELTA_MIN, DELTA_MAX = 1e-20, 1e20
 
 
 def accepts(problem, algorithm=None):
@@ -154,11 +168,12 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     if lam_g0 is not None:
         lam = np.zeros((N, H))
         lam[mask] = np.maximum(-lam_g0[: int(mask.sum())], 0.0)
-        lam = np.where(mask, np.clip(lam, mu / (1e10 * Wsafe), 1e10 * mu / Wsafe), 0.0)
+        lam = np.where(mask, np.clip(lam, mu / (MULTIPLIER_CLIP * Wsafe),
+                                     MULTIPLIER_CLIP * mu / Wsafe), 0.0)
     else:
         lam = np.where(mask, mu / Wsafe, 0.0)
     # the objective is within sum(lam w) ~ m mu of the barrier problem's: end at m mu <= tol
-    mu_end = tol / max(10.0, float(mask.sum()))
+    mu_end = tol / max(MU_END_PAIRS, float(mask.sum()))
     delta = 0.0
     hist = []
     status, message, it = Status.ITERATION_LIMIT, "iteration limit", 0
@@ -173,7 +188,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
 
         E = error(mu)
         while E <= kappa * mu and mu > mu_end:
-            mu = max(mu_end, min(0.2 * mu, mu ** 1.5))
+            mu = max(mu_end, min(MU_FACTOR * mu, mu ** MU_POWER))
             E = error(mu)
         if mu <= mu_end and error(0.0) <= tol:
             status, message = Status.SUCCESS, f"KKT error {error(0.0):.1e} <= tol {tol:g}"
@@ -209,19 +224,20 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         a = a_p
         while True:
             phi_n, W_n, ld_n = barrier(theta + a * d, mu)
-            if phi_n <= phi + 1e-4 * a * slope:
+            if phi_n <= phi + ARMIJO * a * slope:
                 break
             a /= 2
-            if a < 1e-14:
+            if a < MIN_STEP:
                 break
-        if a < 1e-14:
+        if a < MIN_STEP:
             status, message = Status.NUMERICAL_TROUBLE, "line search failed"
             break
         theta = theta + a * d
         W, ld = W_n, ld_n
         lam = lam + a_d * dlam
         Wsafe = np.where(mask, W, 1.0)
-        lam = np.where(mask, np.clip(lam, mu / (1e10 * Wsafe), 1e10 * mu / Wsafe), 0.0)
+        lam = np.where(mask, np.clip(lam, mu / (MULTIPLIER_CLIP * Wsafe),
+                                     MULTIPLIER_CLIP * mu / Wsafe), 0.0)
         hist.append((time.perf_counter() - t0, -ld))
     return _result(problem, _x_from_theta(theta), status, message, it, t0, opts, hist,
                    _multipliers(theta, lam, mask, Z))
@@ -236,15 +252,15 @@ def _regularised_cholesky(K, delta):
         try:
             return np.linalg.cholesky(K), 0.0
         except np.linalg.LinAlgError:
-            delta = 1e-4
+            delta = DELTA_FIRST
     else:
-        delta = max(delta / 3, 1e-20)
+        delta = max(delta / DELTA_SHRINK, DELTA_MIN)
     scale = max(float(np.abs(np.diag(K)).max()), 1.0)
-    while delta < 1e20 * scale:
+    while delta < DELTA_MAX * scale:
         try:
             return np.linalg.cholesky(K + delta * np.eye(n)), delta
         except np.linalg.LinAlgError:
-            delta *= 8.0 if delta > 1e-4 else 100.0
+            delta *= DELTA_GROW if delta > DELTA_FIRST else DELTA_GROW_SMALL
     return None, delta
 
 
@@ -277,12 +293,8 @@ def _multipliers(theta, lam, mask, Z):
 
 
 def _result(problem, x, status, message, it, t0, opts, hist, multipliers):
-    return Result(
-        x=x,
-        objective=problem.evaluate(x),
-        constraint_violation=problem.constraint_violation(x),
-        status=status,
-        solver="barrier",
+    return Result.at(
+        problem, x, status, "barrier",
         native_status=status.value,
         message=message,
         iterations=it,

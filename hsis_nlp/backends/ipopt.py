@@ -239,15 +239,8 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     its = stats.get("iterations", {}) if isinstance(stats, dict) else {}
     objs = list(its.get("obj", []))
     hist = [(seconds * (k + 1) / max(len(objs), 1), float(v)) for k, v in enumerate(objs)]
-    f = problem.evaluate(x)
-    if not np.isfinite(f) and status.ok:
-        status, message = Status.NUMERICAL_TROUBLE, message + " (objective not finite)"
-    return Result(
-        x=x,
-        objective=f,
-        constraint_violation=problem.constraint_violation(x),
-        status=status,
-        solver="ipopt",
+    result = Result.at(
+        problem, x, status, "ipopt",
         native_status=native,
         message=message,
         iterations=int(stats.get("iter_count", 0)) if isinstance(stats, dict) else 0,
@@ -259,3 +252,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         history=hist,
         multipliers=multipliers,
     )
+    if not np.isfinite(result.objective) and status.ok:
+        result.status = Status.NUMERICAL_TROUBLE
+        result.message += " (objective not finite)"
+    return result

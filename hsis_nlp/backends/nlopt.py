@@ -49,7 +49,7 @@ import numpy as np
 
 from .. import interrupt
 from ..errors import SolverError
-from ..result import Result, Status
+from ..result import Result, Status, point_values
 from .options import check_options as _check_options
 
 try:  # pragma: no cover - depends on the install
@@ -90,6 +90,8 @@ DEFAULTS = {
     "local_ftol_rel": 1e-10,
     "local_xtol_rel": 1e-10,
 }
+#: the least seconds a Result reports (nlopt can return before the clock moves)
+MIN_SECONDS = 1e-9
 #: options without a default: name -> type
 OPTIONAL = {"stopval": float, "local": str}
 #: the option that limits the wall time (seconds)
@@ -281,28 +283,9 @@ class _Evaluator:
         self._scatter(self.g, self.g_nz, self._g_idx)
 
 
-def _evaluate(problem, x):
-    """``(f, violation)`` by the Problem; NaN and inf if the Problem's own evaluation fails."""
-    try:
-        return problem.evaluate(x), problem.constraint_violation(x)
-    except RuntimeError:
-        return float("nan"), float("inf")
-
-
 def _error_result(problem, x0, solver, message, opts, seconds=0.0, native="INVALID_ARGS"):
-    x0 = np.asarray(x0, dtype=float)
-    f, viol = _evaluate(problem, x0)
-    return Result(
-        x=x0,
-        objective=f,
-        constraint_violation=viol,
-        status=Status.ERROR,
-        solver=solver,
-        native_status=native,
-        message=message,
-        seconds=max(seconds, 1e-9),
-        options=opts,
-    )
+    return Result.at(problem, x0, Status.ERROR, solver, native_status=native, message=message,
+                     seconds=max(seconds, MIN_SECONDS), options=opts)
 
 
 def _diagnose(problem, x0, split):
@@ -631,11 +614,11 @@ def solve(problem, options=None, x0=None, algorithm=None):
     if not np.isfinite(x).all():
         x = state["best_x"] if state["best_x"] is not None else x0.copy()
         message += " (nlopt returned a non-finite point; the best point seen is kept)"
-    f, viol = _evaluate(problem, x)
+    f, viol = point_values(problem, x)
     ftol = float(opts["feasibility_tol"])
     if state["best_x"] is not None:
         xb = state["best_x"]
-        fb, vb = _evaluate(problem, xb)
+        fb, vb = point_values(problem, xb)
         if constrained:
             # the best point known to be feasible, when nlopt's point is not
             better = (not np.isfinite(f) or viol > ftol) and vb <= ftol
@@ -651,18 +634,15 @@ def solve(problem, options=None, x0=None, algorithm=None):
         message += f" (stopped at a point violating the constraints by {viol:.3g})"
     if notes:
         message += " [" + "; ".join(notes) + "]"
-    return Result(
-        x=x,
-        objective=f,
-        constraint_violation=viol,
-        status=status,
-        solver=solver,
+    # (f and viol were the point's own numbers: Result.at computes them again the same way)
+    return Result.at(
+        problem, x, status, solver,
         native_status=native,
         message=message,
         iterations=ev.n_grad,
         evaluations=ev.n_f,
         gradient_evaluations=ev.n_grad,
-        seconds=max(seconds, 1e-9),
+        seconds=max(seconds, MIN_SECONDS),
         build_seconds=build_seconds,
         options=opts,
         history=history,

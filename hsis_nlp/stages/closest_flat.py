@@ -242,7 +242,7 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
 
 def _energy(W, vb, Y, ridge):
     """``E(p, B)`` from explicit residuals (the Gram-matrix energies of the ALS kernels
-    lose about 1e-9 of it), in the flat's orthonormal gauge (3-5 ms on cat-poses)."""
+    lose about 1e-9 of it), in the flat's orthonormal gauge (timings in TUNING.md)."""
     Wq = orthonormal_gauge(W)[0]
     z, _ = flat_coordinates(Wq, vb, Y, ridge=ridge)
     rec = reconstruct(Wq, np.column_stack([np.ones(len(z)), z]), vb)

@@ -130,8 +130,8 @@ class MvesHessLag(ca.Callback):
     The constraints are linear, so only the objective ``-log|det At|``
     contributes: ``lam_f A^{-1}_{jk} A^{-1}_{li}`` at ``((i,j), (k,l))``.
     Handing this to the solver avoids CasADi differentiating the
-    ``log|det|`` callback twice, which measured 43 s to build and 11 s per
-    evaluation for H = 20.
+    ``log|det|`` callback twice, which is very slow to build and to evaluate
+    (TUNING.md).
     """
 
     def __init__(self, H, m, name="mves_hess_lag"):
@@ -166,8 +166,8 @@ class MvesHessLag(ca.Callback):
         return self._sp
 
     def has_eval_buffer(self):
-        # write straight into IPOPT's buffer: converting the 405k-entry triangle of
-        # H = 30 to a DM cost 40 ms per evaluation
+        # write straight into IPOPT's buffer: converting the triangle (405k entries at
+        # H = 30) to a DM costs more than the rest of the evaluation (TUNING.md)
         return True
 
     def eval_buffer(self, arg, res):
@@ -206,7 +206,22 @@ def simplex_vertices(A, b):
     return np.linalg.solve(A, E).T
 
 
-def initial_simplex(z, margin=0.05):
+#: relative margin by which a start simplex encloses its points strictly (interior start)
+START_MARGIN = 0.05
+#: margin of the enlargement that encloses every point after the rounds stop early
+FINAL_MARGIN = 1e-6
+#: a point is outside the simplex when one of its weights is below -ENCLOSURE_TOL
+ENCLOSURE_TOL = 1e-9
+#: the first working set: the extreme points along max(EXTREME_PER_DIM k, EXTREME_MIN)
+#: directions (besides the axes and the diagonal), and RANDOM_PER_HANDLE H random points
+EXTREME_PER_DIM, EXTREME_MIN, RANDOM_PER_HANDLE = 4, 32, 4
+#: points added per facet and round: max(PER_FACET_MIN, PER_ROUND // H) (TUNING.md)
+PER_FACET_MIN, PER_ROUND = 5, 100
+#: a point added brings the pairs of the facets with w_ih < NEAR / H
+NEAR = 0.5
+
+
+def initial_simplex(z, margin=START_MARGIN):
     r"""A regular simplex about the mean that strictly encloses every point.
 
     With unit facet normals ``n_h`` of a regular simplex (``sum_h n_h = 0``,
@@ -216,9 +231,8 @@ def initial_simplex(z, margin=0.05):
 
     which sums to one and vanishes on facet ``h``; every point is inside
     when ``r >= max_{i,h} n_h^T (z_i - c)``. On whitened points this is a
-    better start for the MVES than an axis-aligned corner simplex (measured
-    on the cat-poses H=10 points: 51 -> 46 IPOPT iterations in the first
-    round with IPOPT's defaults, 24 with the pipeline's ``mu_init`` 1e-2).
+    better start for the MVES than an axis-aligned corner simplex (fewer
+    first-round iterations, TUNING.md).
 
     Parameters
     ----------
@@ -399,7 +413,7 @@ class SimplexResult:
     message: str = ""
 
 
-def _strictly_enclosing(A, b, z, facets, margin=0.05):
+def _strictly_enclosing(A, b, z, facets, margin=START_MARGIN):
     r"""The simplex ``(A, b)`` enlarged about its centroid until the pairs hold strictly.
 
     With barycentric ``w`` and scale ``s >= 1``, ``w' = w / s + (1 - 1/s) / H``
@@ -438,8 +452,8 @@ def _extreme_points(z, n_dirs, rng):
     return np.unique(np.concatenate([proj.argmax(axis=0), proj.argmin(axis=0)]))
 
 
-def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
-                      max_rounds=100, add_per_facet=None, near=0.5, whole_points=False,
+def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSURE_TOL,
+                      max_rounds=100, add_per_facet=None, near=NEAR, whole_points=False,
                       max_time=None, seed=0, progress=None):
     """Minimum-volume simplex enclosing ``z``, by a growing working set of constraints.
 
@@ -455,11 +469,8 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
     the last simplex enlarged about its centroid until the new pairs hold
     strictly (an interior start for IPOPT).
 
-    Measured on the cat-poses points with the pipeline's round solvers
-    (growing rounds capped at 30 iterations): IPOPT for every round, H=10 in
-    8-10 rounds, 3-5 s, H=20 in 16 rounds, 66 s; the barrier back-end for
-    the growing rounds and IPOPT finishing the final one, H=10 in 8-10
-    rounds, 0.4-0.6 s, H=20 in 17 rounds, 4.7 s, the same log volume.
+    Rounds and times of both round solvers on the benchmark animations are
+    in TUNING.md.
 
     Parameters
     ----------
@@ -482,7 +493,7 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
         the simplex is enlarged to enclose them (see ``complete``).
     add_per_facet : int, optional
         Most violating points added per facet and round (default
-        ``max(5, 100 // (k + 1))``).
+        ``max(PER_FACET_MIN, PER_ROUND // (k + 1))``).
     near : float
         A point added brings the pairs of every facet with ``w_ih < near / H``
         (and every facet it violates).
@@ -515,12 +526,13 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
         keep, excluded = np.sort(order[: N - n_out]), np.sort(order[N - n_out:])
     zk = zc[keep]
     rng = np.random.default_rng(seed)
-    first = _extreme_points(zk, max(4 * k, 32), rng)
+    first = _extreme_points(zk, max(EXTREME_PER_DIM * k, EXTREME_MIN), rng)
     # a few random points too, so the working set always spans the flat
-    first = np.union1d(first, rng.choice(zk.shape[0], min(zk.shape[0], 4 * H), replace=False))
+    first = np.union1d(first, rng.choice(zk.shape[0], min(zk.shape[0], RANDOM_PER_HANDLE * H),
+                                           replace=False))
     pairs = np.zeros((zk.shape[0], H), dtype=bool)
     pairs[first] = True
-    per_facet = add_per_facet or max(5, 100 // H)
+    per_facet = add_per_facet or max(PER_FACET_MIN, PER_ROUND // H)
     A, b = initial_simplex(zk)
     results = []
     loose = True  # grow the working set with loose solves, finish with a strict one
@@ -576,7 +588,8 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=1e-9,
                     pairs[pick] |= w[pick] < float(near) / H
     ws = np.flatnonzero(pairs.any(axis=1))
     if not complete:
-        A, b = _strictly_enclosing(A, b, zk, np.ones((zk.shape[0], H), bool), margin=1e-6)
+        A, b = _strictly_enclosing(A, b, zk, np.ones((zk.shape[0], H), bool),
+                                  margin=FINAL_MARGIN)
         message += (f" with {n_out} points outside: the simplex was enlarged to enclose "
                     "them (not the minimum volume)")
         if progress:

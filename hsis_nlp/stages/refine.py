@@ -46,7 +46,7 @@ def refine(vb, Y, handles, weights, tol=1e-4, max_iter=50, max_time=120.0, progr
     t0 = time.perf_counter()
     G = vertex_matrices(handles, vb)
     E = float(((np.einsum("nrh,nh->nr", G, weights) - Y) ** 2).sum())
-    # one (N, 3P, H) array alive at a time: 291 MB each on horse-gallop H=30
+    # one (N, 3P, H) array alive at a time: the largest arrays of the stage (TUNING.md)
     del G
     hist = [E]
     for it in range(1, max_iter + 1):
