@@ -162,8 +162,33 @@ def _evaluate(args):
 # hsis skin, hsis demo (the pipeline; see hsis_nlp.pipeline)
 
 
+def _handles_arg(text):
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or 'auto', got {text!r}") from None
+
+
+def _check_handles_args(args):
+    """-H auto needs --target-erms, and --target-erms needs -H auto (before any work)."""
+    if args.handles == "auto" and args.target_erms is None:
+        raise HsisError("-H auto: give the E_RMS to reach with --target-erms E (e.g. 1.0)")
+    if args.handles != "auto" and args.target_erms is not None:
+        raise HsisError(f"--target-erms: only with -H auto (got -H {args.handles}); "
+                        "use -H auto --target-erms E or leave --target-erms out")
+    if args.target_erms is not None and not args.target_erms > 0:
+        raise HsisError(f"--target-erms: expected an E_RMS > 0, got {args.target_erms}")
+
+
 def _skin_options(parser):
-    parser.add_argument("-H", "--handles", type=int, default=10, help="number of handles (default 10)")
+    parser.add_argument("-H", "--handles", type=_handles_arg, default=10, metavar="H|auto",
+                        help="number of handles (default 10), or auto with --target-erms: the "
+                        "smallest H whose closest flat reaches that E_RMS")
+    parser.add_argument("--target-erms", type=float, default=None, metavar="E",
+                        help="with -H auto: the E_RMS to reach (thousandths of half the rest "
+                        "bounding-box diagonal)")
     parser.add_argument("--no-refine", action="store_true",
                         help="skip Stage 5 (the plain HSIS pipeline)")
     parser.add_argument("--flat-solver", default="alternating",
@@ -228,6 +253,15 @@ def _progress(quiet):
     return say
 
 
+def _status_words(solver, status):
+    """A solver status as a user reads it: the alternating flat's sweep budget is its schedule."""
+    if solver == "alternating" and status == "iteration_limit":
+        return "all sweeps of its schedule done"
+    return {"success": "converged", "acceptable": "converged (acceptable level)",
+            "iteration_limit": "stopped at its iteration limit",
+            "time_limit": "stopped at its time limit"}.get(status, status)
+
+
 def _summary_table(report, out):
     st = report["stages"]
     w = out.write
@@ -235,20 +269,30 @@ def _summary_table(report, out):
     w(f"{'per-vertex':<14}{st['per_vertex']['seconds']:>9.2f}  "
       f"{st['per_vertex']['degenerate_vertices']} degenerate rings\n")
     f = st["closest_flat"]
-    w(f"{'closest flat':<14}{f['seconds']:>9.2f}  {f['solver']} {f['status']}, "
-      f"{f['iterations']} iterations, flat E_RMS {f['e_rms']:.4f}\n")
+    w(f"{'closest flat':<14}{f['seconds']:>9.2f}  {f['solver']}: "
+      f"{_status_words(f['solver'], f['status'])} ({f['iterations']} iterations), "
+      f"flat E_RMS {f['e_rms']:.4f}\n")
     m = st["mves"]
-    w(f"{'mves':<14}{m['seconds']:>9.2f}  ipopt {m['status']}, {m['rounds']} rounds "
+    w(f"{'mves':<14}{m['seconds']:>9.2f}  {m['rounds']} rounds "
       f"({m['barrier_iterations']} barrier + {m['ipopt_iterations']} IPOPT iterations), "
-      f"{m['working_set']} points in the working set\n")
+      f"{m['working_set']} points in the working set, "
+      f"{'every point enclosed' if m['complete'] else 'NOT every point enclosed'}, "
+      f"log volume {m['log_volume']:.4f}\n")
     w(f"{'weights':<14}{st['weights']['seconds']:>9.2f}  {st['weights']['sweeps']} active-set sweeps\n")
-    if "refine" in st:
-        w(f"{'refine':<14}{st['refine']['seconds']:>9.2f}  {st['refine']['iterations']} iterations\n")
+    for name in ("refine", "shippable"):
+        if name in st:
+            w(f"{name:<14}{st[name]['seconds']:>9.2f}  {st[name]['iterations']} iterations\n")
     w(f"\nE_RMS {report['e_rms']:.4f}   max distance {report['max_distance']:.4f}   "
-      f"flat lower bound {report['flat_lower_bound_e_rms']:.4f}   "
+      f"(thousandths of half the rest bounding-box diagonal)\n"
+      f"flat E_RMS {report['flat_lower_bound_e_rms']:.4f}   "
       f"compression {report['compression_ratio']:.2f}   total {report['seconds']:.1f} s\n")
+    auto = report.get("auto_handles")
+    if auto:
+        tried = ", ".join(f"H={h}: {e:.4f}" for h, e in auto["flat_e_rms"].items())
+        w(f"handles chosen: H={auto['chosen']} for target E_RMS {auto['target_e_rms']:g} "
+          f"(flat E_RMS tried: {tried})\n")
     for msg in report.get("warnings", []):
-        w(f"warning: {msg}\n")
+        w(f"\n*** warning: {msg}\n")
 
 
 def _problem_stems(n_vertices, handles):
@@ -349,7 +393,8 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
 
     problems = [] if problems_out is not None else None
     rig, report = skin(
-        rest, faces, poses, handles=args.handles, refine=not args.no_refine,
+        rest, faces, poses, handles=args.handles, target_e_rms=args.target_erms,
+        refine=not args.no_refine,
         flat_solver=args.flat_solver, flat_options=_key_values(args.flat_option, "--flat-option"),
         outlier_fraction=args.outlier_fraction, seed=args.seed,
         progress=_progress(args.quiet), problems_out=problems, mves_rounds=args.mves_rounds,
@@ -358,6 +403,10 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
                              ("refine_tol", args.refine_tol)) if v is not None},
     )
     report["inputs"] = pose_sources or {}
+    import shlex
+
+    report["summary"]["inputs"] = pose_sources or {}
+    report["summary"]["command"] = "hsis " + shlex.join(getattr(args, "_argv", None) or [])
     gltf = _gltf_of(rest, faces, rig, report)
     with out.batch(replace_stale=["poses"] if getattr(args, "write_poses", False) else ()) as b:
         save_rig(b.path("rig.npz"), rig)
@@ -413,6 +462,10 @@ def _skin(args):
 
     from .output import check_folder
 
+    _check_handles_args(args)
+    if args.handles == "auto" and args.save_problems:
+        raise HsisError("--save-problems: not with -H auto (the problems' names depend on H); "
+                        "run once with -H auto, then with the H it chose and --save-problems")
     check_folder(args.out, "-o")
     if args.save_problems:
         check_folder(args.save_problems, "--save-problems")
@@ -440,6 +493,7 @@ def _demo(args):
     from .metrics import evaluate
     from .synthetic import demo_animation, write_animation
 
+    _check_handles_args(args)
     from .output import OutputDir
 
     out = Path(args.out)
@@ -769,6 +823,7 @@ def main(argv=None):
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    args._argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     try:
         # a Ctrl-C inside a native solver that does not return at once ends hsis with 130
         with warnings.catch_warnings(), hard_stop(130, "hsis: interrupted"):

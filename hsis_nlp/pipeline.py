@@ -516,8 +516,74 @@ def run_stages(inputs, options, log, stages=STAGES):
     return values, entries
 
 
+def choose_handles(inputs, options, log, target_e_rms):
+    """The smallest H whose closest flat reaches ``target_e_rms``, by the flat's error alone.
+
+    The closest flat's E_RMS bounds every rig whose handles lie on that flat
+    (section 3 of DESIGN.md), and it falls as H grows; so H is searched on
+    that number only (stage 1 once, stage 2 per H tried; no simplex): H =
+    2, 4, 8, ... until a flat reaches the target, then bisection between the
+    last H that did not and the first that did.
+
+    Parameters
+    ----------
+    inputs : SkinInputs
+        The checked animation (its ``H`` is ignored).
+    options : SkinOptions
+        Flat solver and options used for every H tried.
+    log : StageLog
+    target_e_rms : float
+        E_RMS to reach, in thousandths of half the rest bounding-box diagonal.
+
+    Returns
+    -------
+    H : int
+        The smallest H tried whose flat E_RMS is at most the target (the
+        largest allowed H, with a warning, if none is).
+    tried : dict
+        ``{H: flat E_RMS}`` of every H tried, in the order tried.
+    """
+    N, P = inputs.rest.shape[0], inputs.poses.shape[0]
+    h_max = min(N, 3 * P)
+    pv, _ = per_vertex_stage({"inputs": inputs}, options, log)
+    tried = {}
+    quiet = StageLog(None, None)
+
+    def flat_e(h):
+        if h not in tried:
+            values = {"inputs": dataclasses.replace(inputs, H=h), "per_vertex": pv}
+            _, entry = closest_flat_stage(values, options, quiet)
+            tried[h] = float(entry["e_rms"])
+            log.say("handles", f"H={h}: flat E_RMS {tried[h]:.4f} "
+                    f"{'reaches' if tried[h] <= target_e_rms else 'is above'} the target "
+                    f"{target_e_rms:g}")
+        return tried[h]
+
+    lo, hi = 1, None  # lo: largest H known not to reach; hi: smallest known to reach
+    h = 2
+    while hi is None:
+        if flat_e(h) <= target_e_rms:
+            hi = h
+        else:
+            lo = h
+            if h == h_max:
+                break
+            h = min(2 * h, h_max)
+    if hi is None:
+        log.warn("handles", f"handles: no H up to {h_max} (at most min(N, 3P)) has a flat "
+                 f"E_RMS <= {target_e_rms:g} (H={h_max}: {tried[h_max]:.4f}); using H={h_max}")
+        return h_max, tried
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if flat_e(mid) <= target_e_rms:
+            hi = mid
+        else:
+            lo = mid
+    return hi, tried
+
+
 def skin(animation, faces=None, poses=None, handles=10, *, progress=None, problems_out=None,
-         blas_threads=1, **options):
+         blas_threads=1, target_e_rms=None, **options):
     """Inverse LBS: recover a rig with ``handles`` affine handles from an animation.
 
     ``skin(anim, handles=10)`` with ``anim = load_animation(rest_file, poses)``,
@@ -535,8 +601,15 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         With rest positions: the triangles of the rest mesh (for the one-ring).
     poses : (P, N, 3) float array, optional
         With rest positions: the deformed positions, same vertex order.
-    handles : int
-        Number of handles H.
+    handles : int or "auto"
+        Number of handles H; ``"auto"``: the smallest H whose rig reaches
+        ``target_e_rms``, searched with the closest flat's E_RMS
+        (:func:`choose_handles`); if the rig of that H misses the target,
+        H + 1 is tried (at most twice). ``report["auto_handles"]`` lists the
+        H tried and their flat E_RMS.
+    target_e_rms : float, optional
+        With ``handles="auto"``: the E_RMS to reach (thousandths of half the
+        rest bounding-box diagonal).
     progress : callable, optional
         ``progress(stage, message)``.
     problems_out : list, optional
@@ -593,6 +666,17 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         error, flat lower bound, compression ratio, options and versions.
     """
     rest, faces, poses = animation_arrays(animation, faces, poses, "skin")
+    if isinstance(handles, str) and handles == "auto":
+        if target_e_rms is None or not np.isfinite(float(target_e_rms)) or target_e_rms <= 0:
+            raise HsisError(f"target_e_rms: handles='auto' needs a target E_RMS > 0 (e.g. 1.0), "
+                            f"got {target_e_rms!r}")
+        return _skin_auto(rest, faces, poses, float(target_e_rms), progress=progress,
+                          problems_out=problems_out, blas_threads=blas_threads, **options)
+    if target_e_rms is not None:
+        raise HsisError(f"target_e_rms: only with handles='auto' (got handles={handles!r}); "
+                        "give handles='auto' or leave target_e_rms out")
+    if isinstance(handles, str):
+        raise HsisError(f"handles: expected an integer >= 2 or 'auto', got {handles!r}")
     opts = skin_options(handles=handles, **options)
     with limited_threads(blas_threads):
         t_all = time.perf_counter()
@@ -613,11 +697,106 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         return rig, _report(inputs, opts, entries, log, ev, time.perf_counter() - t_all)
 
 
+def _skin_auto(rest, faces, poses, target, progress, problems_out, blas_threads, **options):
+    """skin(handles="auto"): :func:`choose_handles`, then skin with that H (H + 1 if missed)."""
+    opts = skin_options(handles=2, **options)
+    t0 = time.perf_counter()
+    with limited_threads(blas_threads):
+        inputs = SkinInputs.of(rest, poses, faces, 2)
+        log = StageLog(progress, None)
+        H, tried = choose_handles(inputs, opts, log, target)
+    search = time.perf_counter() - t0
+    h_max = min(inputs.rest.shape[0], 3 * inputs.poses.shape[0])
+    runs = {}
+    for attempt in range(3):
+        rig, report = skin(rest, faces, poses, handles=H, progress=progress,
+                           problems_out=problems_out, blas_threads=blas_threads, **options)
+        runs[str(H)] = report["e_rms"]
+        if report["e_rms"] <= target or H >= h_max or attempt == 2:
+            break
+        if progress:
+            progress("handles", f"H={H}: E_RMS {report['e_rms']:.4f} misses the target "
+                     f"{target:g}; trying H={H + 1}")
+        H += 1
+    report["warnings"] = log.warnings + report["warnings"]
+    if report["e_rms"] > target:
+        report["warnings"].append(f"handles: the rig with H={H} has E_RMS {report['e_rms']:.4f}, "
+                                  f"above the target {target:g}")
+    report["auto_handles"] = {
+        "target_e_rms": target, "chosen": H,
+        "flat_e_rms": {str(h): e for h, e in tried.items()},
+        "rig_e_rms": runs, "search_seconds": search,
+        "means": "H tried by the closest flat's E_RMS (a bound for rigs on that flat), then "
+                 "the smallest H that reached the target skinned in full",
+    }
+    report["seconds"] = time.perf_counter() - t0
+    summary = report_summary({k: v for k, v in report.items() if k != "summary"})
+    summary["seconds"]["choosing H"] = round(search, 3)
+    summary["handles_chosen"] = (f"H={H}, the smallest whose flat reaches E_RMS {target:g} "
+                                 f"(H tried: {', '.join(f'{h}: {e:.4f}' for h, e in tried.items())})")
+    return rig, {"summary": summary, **{k: v for k, v in report.items() if k != "summary"}}
+
+
+#: the unit of E_RMS and of every distance in the report
+UNIT = "thousandths of half the rest bounding-box diagonal"
+
+
+def report_summary(report):
+    """The part of a report a person reads first (``report["summary"]``).
+
+    Parameters
+    ----------
+    report : dict
+        A :func:`skin` report.
+
+    Returns
+    -------
+    dict
+        ``result`` (one sentence), ``e_rms``, ``max_distance``, ``unit``,
+        ``flat_e_rms`` (and what it means), ``handles``, ``handle_kind``
+        (rigid or affine), ``influences`` (most weights of a vertex),
+        ``vertices``, ``poses``, ``seconds`` (per stage and in total),
+        ``warnings``, ``version``; :mod:`hsis_nlp.cli` adds ``inputs`` and
+        ``command`` (the command line that reproduces it).
+    """
+    o = report["options"]
+    kind = "rigid" if o.get("rigid") else "affine"
+    return {
+        "result": (f"{report['n_handles']} {kind} handles, at most "
+                   f"{report['weights_per_vertex']} influences per vertex: E_RMS "
+                   f"{report['e_rms']:.4f}, max distance {report['max_distance']:.4f} ({UNIT})"),
+        "e_rms": report["e_rms"],
+        "max_distance": report["max_distance"],
+        "unit": UNIT,
+        "flat_e_rms": report["flat_lower_bound_e_rms"],
+        "flat_e_rms_means": ("E_RMS of the closest flat found (stage 2): a rig whose handles "
+                             "lie on that flat cannot do better; refinement may go a little "
+                             "below it by leaving the flat"),
+        "handles": report["n_handles"],
+        "handle_kind": kind,
+        "influences": report["weights_per_vertex"],
+        "vertices": report["n_vertices"],
+        "poses": report["n_poses"],
+        "seconds": {**{k: round(v["seconds"], 3) for k, v in report["stages"].items()},
+                    "total": round(report["seconds"], 3)},
+        "warnings": list(report["warnings"]),
+        "version": report["versions"]["hsis_nlp"],
+    }
+
+
 def _report(inputs, opts, entries, log, ev, seconds):
     P, N, _ = inputs.poses.shape
-    return {
+    # solver internals under their stage
+    if "closest_flat" in entries:
+        entries["closest_flat"]["solver_options"] = flat_options(opts)
+    if "mves" in entries:
+        entries["mves"]["solver_options"] = {
+            "ipopt": {**MVES_IPOPT, **(opts.mves_options or {})},
+            "barrier": ({"growing": MVES_BARRIER_LOOSE, "warm": MVES_BARRIER_WARM,
+                         "final": MVES_BARRIER_FINAL} if opts.mves_rounds == "barrier" else None),
+        }
+    report = {
         "n_vertices": N, "n_poses": P, "n_handles": inputs.H,
-        "stages": entries,
         "warnings": log.warnings,
         "flat_lower_bound_e_rms": entries["closest_flat"]["e_rms"],
         "e_rms": ev["e_rms"],
@@ -629,19 +808,18 @@ def _report(inputs, opts, entries, log, ev, seconds):
         "seconds": seconds,
         "options": {
             "handles": inputs.H, "refine": bool(opts.refine), "flat_solver": opts.flat_solver,
-            "flat_options": flat_options(opts),
-            "mves_options": {**MVES_IPOPT, **(opts.mves_options or {})},
+            "flat_options": opts.flat_options or {},
+            "mves_options": opts.mves_options or {},
             "outlier_fraction": opts.outlier_fraction, "refine_tol": opts.refine_tol,
             "refine_max_iter": opts.refine_max_iter, "seed": opts.seed,
             "mves_time_limit": opts.mves_time_limit, "mves_rounds": opts.mves_rounds,
             "max_influences": opts.max_influences, "rigid": bool(opts.rigid),
             "shippable_tol": opts.shippable_tol, "shippable_max_iter": opts.shippable_max_iter,
-            "mves_barrier_options": ({"growing": MVES_BARRIER_LOOSE, "warm": MVES_BARRIER_WARM,
-                                      "final": MVES_BARRIER_FINAL}
-                                     if opts.mves_rounds == "barrier" else None),
         },
+        "stages": entries,
         "versions": versions(),
     }
+    return {"summary": report_summary(report), **report}
 
 
 def rig_influences(w):

@@ -81,8 +81,8 @@ def test_mves_round_solvers_agree_and_the_last_solve_is_ipopt():
     mf, mp = fast["stages"]["mves"], pure["stages"]["mves"]
     assert mf["complete"] and mp["complete"]
     assert mf["round_solver"] == "barrier" and mf["barrier_iterations"] > 0
-    assert fast["options"]["mves_barrier_options"]["final"]["tol"] > 0
-    assert pure["options"]["mves_barrier_options"] is None
+    assert fast["stages"]["mves"]["solver_options"]["barrier"]["final"]["tol"] > 0
+    assert pure["stages"]["mves"]["solver_options"]["barrier"] is None
     assert mp["barrier_iterations"] == 0 and mp["ipopt_iterations"] == mp["iterations"]
     # IPOPT finishes the barrier's final rounds (and agrees at once)
     assert mf["ipopt_solves"] >= 1 and mf["status"] == "success"

@@ -517,6 +517,8 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     C += 1e-12 * max(np.trace(C), 1e-300) * np.eye(k)
     Linv = np.linalg.inv(np.linalg.cholesky(C))
     zc = (z - mu) @ Linv.T
+    # the simplex of z is A @ Linv: its log volume is the conditioned one less this
+    logdet_linv = float(np.linalg.slogdet(Linv)[1])
     keep = np.arange(N)
     excluded = np.zeros(0, dtype=int)
     if outlier_fraction > 0:
@@ -566,7 +568,7 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
         if progress:
             progress(f"MVES round {rnd + 1}: {ws.size} points, {n_in} constraints, "
                      f"{res.solver} {res.status.value}{' (loose)' if loose else ''} in {res.iterations} "
-                     f"iterations, log volume {-np.linalg.slogdet(A)[1]:.4f}, "
+                     f"iterations, log volume {-np.linalg.slogdet(A)[1] - logdet_linv:.4f}, "
                      f"{n_out} points outside")
         if n_out == 0:
             if loose:
