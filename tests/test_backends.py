@@ -1,7 +1,6 @@
 """The solver back-ends: the Result contract over every back-end, agreement, nlopt specifics."""
 
 import json
-import time
 
 import casadi as ca
 import numpy as np
@@ -216,9 +215,9 @@ def test_nlopt_nan_objective_stops_and_reports():
     x = ca.MX.sym("x", 2)
     p = Problem(stage="test", x=x, f=ca.sqrt(x[0]) + x[1] ** 2, g=None, lbx=None, ubx=None,
                 lbg=None, ubg=None, x0=[-1.0, 1.0])
-    t = time.perf_counter()
     r = solve(p, "nlopt:LD_LBFGS", {"maxeval": 50})
-    assert time.perf_counter() - t < 10
+    # it stops (nlopt never stops on a NaN by itself: the evaluation budget ends it)
+    assert 1 <= r.evaluations <= 50
     assert not r.ok
     assert np.isnan(r.objective) or r.status is Status.NUMERICAL_TROUBLE
 

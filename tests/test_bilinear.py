@@ -121,14 +121,38 @@ def test_handles_from_rows_is_handles_given_coefficients():
     np.testing.assert_allclose(X, np.ascontiguousarray(Gt.T).reshape(-1, 4), rtol=1e-8, atol=1e-9)
 
 
-def test_sweeps_decrease_the_flat_energy_monotonically():
+def test_each_als_half_step_lowers_the_energy_without_the_guard():
+    # _sweeps keeps a sweep only when it lowers E, so its history cannot rise: what must
+    # hold is that each half-step is the exact minimiser it claims to be, unguarded
+    rng = np.random.default_rng(3)
+    Wtrue, vb, Y = _problem(rng, N=400, P=4, H=3)
+    C = np.column_stack([np.ones(400), rng.standard_normal((400, 2))])
+    Y = reconstruct(Wtrue, C, vb) + 1e-3 * rng.standard_normal(Y.shape)
+    W = Wtrue + 0.1 * rng.standard_normal(Wtrue.shape)
+
+    def explicit(W, C):
+        return float(((reconstruct(W, C, vb) - Y) ** 2).sum())
+
+    energies = []  # after each half-step, from explicit residuals
+    for _ in range(8):
+        z, _ = flat_coordinates(W, vb, Y)  # the z-step: closest point of each vertex flat
+        C = np.column_stack([np.ones(len(z)), z])
+        energies.append(explicit(W, C))
+        W = handles_given_coefficients(C, vb, Y)  # the W-step: least squares for fixed C
+        energies.append(explicit(W, C))
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(energies, energies[1:])), energies
+    assert energies[-1] < 0.5 * energies[0]
+
+
+def test_extrapolated_sweeps_beat_plain_als_in_the_same_sweeps():
     rng = np.random.default_rng(3)
     Wtrue, vb, Y = _problem(rng, N=400, P=4, H=3)
     C = np.column_stack([np.ones(400), rng.standard_normal((400, 2))])
     Y = reconstruct(Wtrue, C, vb) + 1e-3 * rng.standard_normal(Y.shape)
     W0 = Wtrue + 0.1 * rng.standard_normal(Wtrue.shape)
     W, E, status, message, it, hist = _sweeps(W0, vb, Y, 30, 0.0, 0.0, np.inf, True)
-    Es = [h[1] for h in hist]
-    assert all(b <= a for a, b in zip(Es, Es[1:]))
+    _, E_plain, *_ = _sweeps(W0, vb, Y, 30, 0.0, 0.0, np.inf, False)
     assert E == pytest.approx(flat_energy(W, vb, Y), rel=1e-12)
-    assert E < flat_energy(W0, vb, Y)
+    assert E < E_plain < flat_energy(W0, vb, Y)
+    # the noise floor: the generating flat's energy, which the fit must reach
+    assert E <= 1.001 * flat_energy(Wtrue, vb, Y)

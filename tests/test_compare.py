@@ -103,20 +103,22 @@ def test_table_csv_json_and_plots(tmp_path):
 
 
 @pytest.mark.parametrize("manifest", SUITE_SMALL, ids=lambda p: p.stem)
-def test_every_backend_reaches_the_shipped_reference_or_says_it_did_not(manifest):
+def test_every_backend_that_takes_a_shipped_problem_reaches_its_reference(manifest):
+    # (this test passed when every solver timed out: a limit is now a failure, and the
+    # back-ends' own accepts() says which must solve the problem)
+    from hsis_nlp.backends import accepts
+
     problem = load_problem(manifest)
     solvers = ["ipopt", "nlopt:LD_SLSQP", "nlopt:LD_LBFGS", "alternating"]
-    rows = compare([problem], solvers, time_limit=20)
-    took = 0
+    rows = compare([problem], solvers, time_limit=120)
     for r in rows:
-        if r["status"] == "error":
-            assert r["message"]  # a refusal with its reason
+        if not accepts(problem, r["solver"]):
+            assert r["status"] == "error" and r["message"]  # a refusal with its reason
             continue
-        took += 1
-        if r["status"] in ("success", "acceptable"):
-            assert r["reached"], (r["solver"], r["objective"], r["reference"], r["message"])
-        assert r["constraint_violation"] <= 1e-6 or r["status"] not in ("success",)
-    assert took >= 2  # ipopt and SLSQP take every stage
+        assert r["status"] == "success", (r["solver"], r["status"], r["message"])
+        assert r["reached"], (r["solver"], r["objective"], r["reference"], r["message"])
+        assert r["constraint_violation"] <= 1e-6
+    assert accepts(problem, "ipopt") and accepts(problem, "nlopt:LD_SLSQP")
 
 
 def test_cli_solve_prints_and_writes_json(tmp_path, capsys):

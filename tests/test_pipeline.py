@@ -39,11 +39,18 @@ def test_synthetic_ground_truth_is_recovered(small, skinned):
     np.testing.assert_allclose(rig.weights.sum(axis=1), 1.0, atol=1e-9)
 
 
-def test_report_contents(skinned):
+def test_report_contents(small, skinned):
     _, report = skinned
-    for stage in ("per_vertex", "closest_flat", "mves", "weights", "refine"):
-        assert report["stages"][stage]["seconds"] >= 0
-    assert report["flat_lower_bound_e_rms"] >= 0
+    stages = ("per_vertex", "closest_flat", "mves", "weights", "refine")
+    # every stage ran and was timed, within the run's own time (the stages are its parts)
+    assert tuple(report["stages"]) == stages
+    seconds = [report["stages"][s]["seconds"] for s in stages]
+    assert all(t > 0 for t in seconds) and sum(seconds) <= report["seconds"]
+    assert report["flat_lower_bound_e_rms"] == report["stages"]["closest_flat"]["e_rms"]
+    # the report's numbers are the rig's: the refined energy is the final E_RMS's (E_RMS
+    # centres each pose, which can only lower it)
+    rms = 1000 * np.sqrt(report["stages"]["refine"]["energy"] / small.poses.size)
+    assert 0.99 * rms <= report["e_rms"] <= rms * (1 + 1e-9)
     assert report["stages"]["mves"]["status"] in ("success", "acceptable")
     assert "casadi" in report["versions"]
     json.dumps(report)  # JSON-ready
