@@ -409,8 +409,17 @@ def _floats(tokens):
     return np.fromiter(map(float, tokens), dtype=np.float64, count=len(tokens))
 
 
+#: integers beyond this are clamped to it (still out of range as an index; no OverflowError)
+_INT_CLAMP = 2 ** 62
+
+
+def _int(token):
+    v = int(token)
+    return v if -_INT_CLAMP <= v <= _INT_CLAMP else (_INT_CLAMP if v > 0 else -_INT_CLAMP)
+
+
 def _ints(tokens):
-    return np.fromiter(map(int, tokens), dtype=np.int64, count=len(tokens))
+    return np.fromiter(map(_int, tokens), dtype=np.int64, count=len(tokens))
 
 
 def _first_bad_token(records, lines, conv, width=None):

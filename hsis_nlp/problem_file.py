@@ -38,6 +38,7 @@ import json
 import os
 import re
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -328,7 +329,55 @@ def read_manifest(path):
     for key in ("stage", "arrays", "npz"):
         if key not in m:
             raise ProblemError(f"problem file {manifest_path}: the manifest has no {key!r} entry")
+    _check_fields(m, manifest_path)
     return m
+
+
+def _check_fields(m, manifest_path):
+    """Refuse a manifest whose entries have the wrong types (before any of them is used)."""
+    def bad(key, expected, got):
+        raise ProblemError(
+            f"problem file {manifest_path}: the manifest's {key} must be {expected}, got "
+            f"{got!r:.80}; save the problem again (hsis skin --save-problems, save_problem)"
+        )
+
+    if not isinstance(m["stage"], str):
+        bad("'stage'", "a stage name", m["stage"])
+    if m.get("name") is not None and not isinstance(m["name"], str):
+        bad("'name'", "a string", m["name"])
+    for key in ("options", "size"):
+        if m.get(key) is not None and not isinstance(m[key], dict):
+            bad(f"{key!r}", "an object", m[key])
+    for k, v in (m.get("size") or {}).items():
+        if isinstance(v, bool) or not isinstance(v, int):
+            bad(f"size {k!r}", "an integer", v)
+    ref = m.get("reference")
+    if ref is not None:
+        if not isinstance(ref, dict):
+            bad("'reference'", "an object or null", ref)
+        for k in ("objective", "objective_tol", "e_rms", "e_rms_tol"):
+            if k in ref and (isinstance(ref[k], bool) or not isinstance(ref[k], (int, float))):
+                bad(f"reference {k!r}", "a number", ref[k])
+        for k in ("objective", "objective_tol"):
+            if k not in ref:
+                bad(f"reference {k!r}", "present (the reference's value and tolerance)", None)
+        if ("e_rms" in ref) != ("e_rms_tol" in ref):
+            bad("reference 'e_rms' and 'e_rms_tol'", "given together", sorted(ref))
+    arrays = m["arrays"]
+    if not isinstance(arrays, dict) or not arrays:
+        bad("'arrays'", "an object of name: {shape, dtype, sha256}", arrays)
+    for name, meta in arrays.items():
+        if not isinstance(meta, dict):
+            bad(f"array {name!r}", "an object {shape, dtype, sha256}", meta)
+        shape = meta.get("shape")
+        if (not isinstance(shape, list)
+                or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
+                           for d in shape)):
+            bad(f"array {name!r} shape", "a list of sizes", shape)
+        if not isinstance(meta.get("dtype"), str):
+            bad(f"array {name!r} dtype", "a dtype string such as '<f8'", meta.get("dtype"))
+        if not isinstance(meta.get("sha256"), str):
+            bad(f"array {name!r} sha256", "a hex digest", meta.get("sha256"))
 
 
 def _npz_path(manifest_path, name):
@@ -373,7 +422,7 @@ def _read_npz(npz_path, manifest):
                 "(no pickle); store numeric arrays only"
             ) from exc
         raise ProblemError(f"problem file: {npz_path} is corrupt: {exc}") from exc
-    except (zipfile.BadZipFile, EOFError, OSError, KeyError) as exc:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, KeyError) as exc:
         raise ProblemError(
             f"problem file: {npz_path} is truncated or not an NPZ archive "
             f"({type(exc).__name__}: {exc}); save the problem again"
@@ -390,8 +439,7 @@ def _read_npz(npz_path, manifest):
         meta = manifest["arrays"][k]
         if a.dtype == object:
             raise ProblemError(f"problem file: {npz_path} array {k!r} is an object array")
-        if list(a.shape) != list(meta.get("shape", a.shape)) or (
-                "dtype" in meta and np.dtype(a.dtype).str != str(meta["dtype"])):
+        if list(a.shape) != meta["shape"] or a.dtype.str != meta["dtype"]:
             raise ProblemError(
                 f"problem file: array {k!r} in {npz_path} has shape {list(a.shape)} and "
                 f"dtype {a.dtype.str}, the manifest says shape {meta.get('shape')} and dtype "

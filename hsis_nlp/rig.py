@@ -39,6 +39,7 @@ import contextlib
 import json
 import re
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -242,7 +243,7 @@ def _load_npz(path):
             meta_arr = z["metadata_json"] if "metadata_json" in names else None
     except RigError:
         raise
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError, KeyError) as exc:
         raise RigError(
             f"{path}: not a readable .npz rig ({type(exc).__name__}: {exc}); {fix}"
         ) from None
