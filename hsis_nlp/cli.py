@@ -390,8 +390,10 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
     from .jsonable import jsonable
     from .pipeline import skin
     from .rig import save_rig
+    from .shown_warnings import merge
 
     problems = [] if problems_out is not None else None
+    before = list(getattr(args, "_shown_warnings", []))  # e.g. the mesh loader's
     rig, report = skin(
         rest, faces, poses, handles=args.handles, target_e_rms=args.target_erms,
         refine=not args.no_refine,
@@ -407,6 +409,8 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
 
     report["summary"]["inputs"] = pose_sources or {}
     report["summary"]["command"] = "hsis " + shlex.join(getattr(args, "_argv", None) or [])
+    # every warning printed, the loader's included, is in report.json
+    report["warnings"] = merge(before, report.get("warnings", []))
     gltf = _gltf_of(rest, faces, rig, report)
     with out.batch(replace_stale=["poses"] if getattr(args, "write_poses", False) else ()) as b:
         save_rig(b.path("rig.npz"), rig)
@@ -425,6 +429,9 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
 
             write_pictures(b.path, rest, faces, rig, poses,
                            names=_pose_names(anim, len(poses))[0] if anim is not None else None)
+        report["warnings"] = merge(report["warnings"], getattr(args, "_shown_warnings", []))
+        if isinstance(report.get("summary"), dict):
+            report["summary"]["warnings"] = list(report["warnings"])
         b.write_text("report.json", json.dumps(jsonable(report), indent=1))
         out_written = list(b.staged)
     if gltf is None and out.owns("rig.glb"):  # an earlier run's, of another rig
@@ -820,6 +827,7 @@ def main(argv=None):
         ``hsis: warning: <message>``.
     """
     from .interrupt import hard_stop
+    from .shown_warnings import shown_warnings
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -828,7 +836,8 @@ def main(argv=None):
         # a Ctrl-C inside a native solver that does not return at once ends hsis with 130
         with warnings.catch_warnings(), hard_stop(130, "hsis: interrupted"):
             warnings.showwarning = _show_warning
-            return int(args._run(args) or 0)
+            with shown_warnings() as args._shown_warnings:
+                return int(args._run(args) or 0)
     except HsisError as exc:
         print(f"hsis: error: {exc}", file=sys.stderr)
         return 2

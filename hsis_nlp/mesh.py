@@ -989,8 +989,10 @@ def load_animation(rest, poses):
         If vertices of the rest mesh belong to no face (how many and the first
         few indices): they have no one-ring. If poses have a face list
         different from the rest pose's: poses contribute only positions, the
-        faces are the rest mesh's. If the rest file is also given as a pose
-        (it then counts as an identity pose).
+        faces are the rest mesh's; if such a pose's vertices seem to be in
+        another order (the rest faces' edges are over 3x longer on it than its
+        own faces' edges). If poses repeat an earlier pose exactly. If the rest
+        file is also given as a pose (it then counts as an identity pose).
     """
     rest_path = _check_file(rest, "rest")
     V0, F0, scan0 = _load_mesh(rest_path, "rest")
@@ -1017,6 +1019,7 @@ def load_animation(rest, poses):
     P = np.empty((len(files), n, 3), dtype=np.float64)
     ref = scan0
     other_faces = []
+    reordered, n_reordered = None, 0
     for k, (p, arg) in enumerate(files):
         Vp, Fp, scan = _load_mesh(p, arg, ref=ref)
         if scan is not None and scan.face_need is not None:
@@ -1030,6 +1033,29 @@ def load_animation(rest, poses):
         P[k] = Vp
         if not np.array_equal(Fp, F0):
             other_faces.append(p)
+            ratio = _edge_ratio(Vp, F0, Fp)
+            if ratio > _REORDERED_RATIO and reordered is None:
+                reordered = (p, ratio)
+            n_reordered += ratio > _REORDERED_RATIO
+    if reordered is not None:
+        warnings.warn(
+            f"poses: the vertices of {n_reordered} pose file(s) seem to be in another order "
+            f"than the rest pose's (first: {reordered[0]}: the rest mesh's edges are "
+            f"{reordered[1]:.1f}x longer on it than the pose's own edges); hsis matches "
+            "vertices by their index, so every pose must list them in the rest pose's order",
+            MeshWarning,
+            stacklevel=2,
+        )
+    dup = _duplicate_poses(P)
+    if dup:
+        k, j = dup[0]
+        warnings.warn(
+            f"poses: {len(dup)} pose file(s) repeat an earlier pose's positions exactly "
+            f"(first: {files[k][0]} = {files[j][0]}); a duplicate adds nothing but weight "
+            "on that pose: check that the right pose files were given",
+            MeshWarning,
+            stacklevel=2,
+        )
     if other_faces:
         warnings.warn(
             f"poses: {len(other_faces)} of {len(files)} pose file(s) have a "
@@ -1052,6 +1078,37 @@ def load_animation(rest, poses):
             stacklevel=2,
         )
     return Animation(V0, F0, P, rest_path, [p for p, _ in files])
+
+
+#: a pose whose own faces fit it this many times better than the rest mesh's is reordered
+_REORDERED_RATIO = 3.0
+
+
+def _edge_ratio(V, F_rest, F_own):
+    """Mean edge length on ``V`` of the rest faces over that of the pose's own faces.
+
+    About 1 for a pose whose face list differs but whose vertices are in the
+    rest order; large when the vertices were reordered (the rest faces then
+    join far-apart points).
+    """
+    def mean_edge(F):
+        F = np.asarray(F)
+        if F.size == 0:
+            return np.nan
+        return float(np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=-1).mean())
+
+    own = mean_edge(F_own)
+    return mean_edge(F_rest) / own if own > 0 else 1.0
+
+
+def _duplicate_poses(P):
+    """``[(k, j), ...]``: pose ``k`` has exactly the positions of the earlier pose ``j``."""
+    if len(P) < 2:
+        return []
+    _, first, inverse = np.unique(P.reshape(len(P), -1), axis=0, return_index=True,
+                                  return_inverse=True)
+    inverse = np.asarray(inverse).ravel()
+    return [(k, int(first[inverse[k]])) for k in range(len(P)) if first[inverse[k]] != k]
 
 
 # ---------------------------------------------------------------------------

@@ -39,6 +39,7 @@ from .mesh import animation_arrays, one_ring
 from .normalised import normalisation, transforms_to_input_units
 from .result import Status
 from .rig import Rig
+from .shown_warnings import merge, shown_warnings
 from .stages.closest_flat import closest_flat_problem, initial_flat
 from .stages.mves import enclosing_simplex
 from .stages.per_vertex import homogeneous, per_vertex_transforms, stacked_positions
@@ -678,7 +679,7 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
     if isinstance(handles, str):
         raise HsisError(f"handles: expected an integer >= 2 or 'auto', got {handles!r}")
     opts = skin_options(handles=handles, **options)
-    with limited_threads(blas_threads):
+    with limited_threads(blas_threads), shown_warnings() as shown:
         t_all = time.perf_counter()
         inputs = SkinInputs.of(rest, poses, faces, opts.handles)
         log = StageLog(progress, problems_out)
@@ -694,7 +695,12 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
             "handle_kind": "rigid" if opts.rigid else "affine",
         })
         ev = evaluate(inputs.rest, inputs.poses, rig)
-        return rig, _report(inputs, opts, entries, log, ev, time.perf_counter() - t_all)
+        report = _report(inputs, opts, entries, log, ev, time.perf_counter() - t_all)
+        # every warning shown while skinning is in the report too
+        report["warnings"] = merge(report["warnings"], shown)
+        if isinstance(report.get("summary"), dict):
+            report["summary"]["warnings"] = list(report["warnings"])
+        return rig, report
 
 
 def _skin_auto(rest, faces, poses, target, progress, problems_out, blas_threads, **options):
