@@ -40,6 +40,9 @@ sys.exit(main(sys.argv[1:]))
 """
 
 SLOW_IPOPT = ["--option", "max_iter=100000000", "--option", "tol=1e-300"]
+#: IPOPT's own loop (the case CasADi swallowed); the exact Hessian of creature-h5-flat takes
+#: 17-24 s of native code to build, where the CLI's watchdog ends the run instead
+LBFGS = ["--option", "hessian_approximation=limited-memory"]
 SLOW_NLOPT = ["--option", "maxeval=100000000", "--option", "ftol_rel=0", "--option",
               "xtol_rel=0", "--option", "ftol_abs=0"]
 
@@ -87,7 +90,7 @@ def _assert_interrupted(code, err, delay):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("solver, problem, options", [
-    ("ipopt", "creature-h5-flat", SLOW_IPOPT),
+    ("ipopt", "creature-h5-flat", SLOW_IPOPT + LBFGS),
     ("nlopt:LD_LBFGS", "creature-h5-flat", SLOW_NLOPT),
     ("alternating", "creature-h5-flat", SLOW_IPOPT),
     ("barrier", "creature-h5-mves", SLOW_IPOPT),
@@ -149,7 +152,8 @@ def test_sigint_during_hsis_compare(tmp_path):
     out = tmp_path / "cmp"
     code, err, delay = _interrupt(
         ["compare", str(PROBLEMS / "creature-h5-flat.json"), "--solvers",
-         "ipopt[max_iter=100000000;tol=1e-300],nlopt:LD_LBFGS", "--out", str(out)], "ipopt")
+         "ipopt[max_iter=100000000;tol=1e-300;hessian_approximation=limited-memory],"
+         "nlopt:LD_LBFGS", "--out", str(out)], "ipopt")
     _assert_interrupted(code, err, delay)
     assert "nlopt" not in err.split("SOLVING ipopt")[1]  # no later solve started
     assert not out.exists()

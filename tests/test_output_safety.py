@@ -273,3 +273,17 @@ def test_check_output_file_allows_its_own_file(tmp_path):
     p.write_text("user")
     with pytest.raises(OutputError, match="not written by hsis"):
         check_output_file(p)
+
+
+def test_python_dash_m_exits_with_the_code(tmp_path):
+    """``python -m hsis_nlp`` exits 2 on a refusal, like ``hsis`` (it exited 0)."""
+    import subprocess
+    import sys
+
+    f = tmp_path / "afile"
+    f.write_text("x")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    r = subprocess.run([sys.executable, "-m", "hsis_nlp", "solve",
+                        str(PROBLEMS / "tube-h3-weights.json"), "--out", str(tmp_path)],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 2 and "is a folder; give a file name" in r.stderr
