@@ -65,7 +65,26 @@ METHODS = {
     "hsis": "dense, affine, defaults",
     "dembones-4": "nnz=4, default iterations",
     "dembones-8": "nnz=8, default iterations",
+    "hsis-k4-affine": "K=4 influences, affine (--max-influences 4)",
+    "hsis-k4-rigid": "K=4 influences, rigid (--max-influences 4 --rigid)",
 }
+#: skin() options of each hsis method
+HSIS_METHODS = {
+    "hsis": {},
+    "hsis-k4-affine": {"max_influences": 4},
+    "hsis-k4-rigid": {"max_influences": 4, "rigid": True},
+}
+#: issue 12 targets: case -> (K=4 affine E_RMS, K=4 rigid E_RMS)
+SHIP_TARGETS = {
+    ("cat-poses", 10): (5.3, 7.5), ("cat-poses", 20): (2.55, 3.8),
+    ("lion-poses", 10): (5.3, 7.6), ("horse-gallop", 10): (5.1, 6.8),
+}
+#: issue 12: hsis-k4-rigid at most Dem Bones' (4 influences) time on these cases
+SHIP_TIME_CASES = [("cat-poses", 10), ("lion-poses", 10)]
+
+
+def _is_hsis(method):
+    return method in HSIS_METHODS
 
 #: issue 5 targets
 ERMS_RATIO_TARGET = 0.6
@@ -92,14 +111,14 @@ def _maxrss_mib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _run_hsis(rest, poses, faces, H, out):
+def _run_hsis(rest, poses, faces, H, out, **options):
     from hsis_nlp import skin
 
     def progress(stage, message):
         print(f"    [hsis {stage}] {message}", file=sys.stderr, flush=True)
 
     t = time.perf_counter()
-    rig, report = skin(rest, faces, poses, handles=H, progress=progress)
+    rig, report = skin(rest, faces, poses, handles=H, progress=progress, **options)
     out["method_seconds"] = time.perf_counter() - t
     out["stages"] = {
         name: {k: v for k, v in st.items() if isinstance(v, (int, float, str, bool)) or v is None}
@@ -181,8 +200,8 @@ def worker(spec_path, result_path):
         out["n_vertices"], out["n_poses"] = int(rest.shape[0]), int(poses.shape[0])
         out["rss_before_method_mib"] = _maxrss_mib()
         H = int(spec["handles"])
-        if spec["method"] == "hsis":
-            rig = _run_hsis(rest, poses, faces, H, out)
+        if _is_hsis(spec["method"]):
+            rig = _run_hsis(rest, poses, faces, H, out, **HSIS_METHODS[spec["method"]])
         else:
             rig = _run_dembones(rest, poses, faces, H, int(spec["nnz"]), out)
         out["rss_after_method_mib"] = _maxrss_mib()
@@ -190,7 +209,7 @@ def worker(spec_path, result_path):
         out["e_rms"] = ev["e_rms"]
         out["max_distance"] = ev["max_distance"]
         out["weights_per_vertex"] = ev["weights_per_vertex"]
-        if spec["method"] == "hsis":
+        if _is_hsis(spec["method"]):
             # the pipeline's own E_RMS must agree with the evaluator's
             same = abs(out["report_e_rms"] - ev["e_rms"]) <= 1e-6 * max(1.0, ev["e_rms"])
             out["check"] = "ok" if same else f"report E_RMS {out['report_e_rms']:.4f} != evaluator"
@@ -257,7 +276,7 @@ def plan(cases, methods, threads):
     runs = []
     for dataset, H in cases:
         for m in methods:
-            if m == "hsis":
+            if _is_hsis(m):
                 runs.append({"dataset": dataset, "handles": H, "method": m})
             else:
                 nnz = int(m.split("-")[1])
@@ -343,7 +362,7 @@ def summarise(runs_done, refs):
     for k in order:
         group = keyed[k]
         dataset, H, method = k
-        if method == "hsis":
+        if _is_hsis(method):
             best = group[0]
             settings = METHODS[method]
         else:
@@ -387,7 +406,7 @@ def summarise(runs_done, refs):
     # hsis_time / dembones_time at the same case (Dem Bones 4 influences, faster threads)
     by = {(r["dataset"], r["H"], r["method"]): r for r in rows}
     for r in rows:
-        if r["method"] == "hsis":
+        if _is_hsis(r["method"]):
             db = by.get((r["dataset"], r["H"], "dembones-4"))
             if db and db["ok"] and r["ok"] and db["seconds"]:
                 r["time_over_dembones4"] = r["seconds"] / db["seconds"]
@@ -414,6 +433,23 @@ def check_targets(rows):
         if h and d and h["ok"] and d["ok"]:
             lines.append((f"time {ds} {H}: hsis <= Dem Bones (4 infl.)", h["seconds"] <= d["seconds"],
                           f"{h['seconds']:.1f} s vs {d['seconds']:.1f} s (ratio {h['seconds'] / d['seconds']:.1f})"))
+    for (ds, H), (t_aff, t_rig) in SHIP_TARGETS.items():
+        for method, target in (("hsis-k4-affine", t_aff), ("hsis-k4-rigid", t_rig)):
+            r = by.get((ds, H, method))
+            if r is None:
+                continue
+            what = f"E_RMS {ds} {H} {method} <= {target} (issue 12)"
+            if r["ok"]:
+                lines.append((what, r["e_rms"] <= target, f"{r['e_rms']:.3f}"))
+            else:
+                lines.append((what, None, f"no result ({r['check']})"))
+    for ds, H in SHIP_TIME_CASES:
+        h, d = by.get((ds, H, "hsis-k4-rigid")), by.get((ds, H, "dembones-4"))
+        if h and d and h["ok"] and d["ok"]:
+            lines.append((f"time {ds} {H}: hsis-k4-rigid <= Dem Bones (4 infl.) (issue 12)",
+                          h["seconds"] <= d["seconds"],
+                          f"{h['seconds']:.1f} s vs {d['seconds']:.1f} s "
+                          f"(ratio {h['seconds'] / d['seconds']:.2f})"))
     h = by.get(("horse-gallop", 10, "hsis"))
     if h and h["ok"]:
         lines.append((f"time horse-gallop 10 < {HORSE10_SECONDS:.0f} s", h["seconds"] < HORSE10_SECONDS,
@@ -464,16 +500,17 @@ def markdown_table(rows):
 
 
 def stage_table(runs_done):
-    names = ["per_vertex", "closest_flat", "mves", "weights", "refine"]
-    out = ["| case | total s | " + " | ".join(names) + " | closest_flat status | refine iters |",
-           "|---|---|" + "---|" * len(names) + "---|---|"]
+    names = ["per_vertex", "closest_flat", "mves", "weights", "refine", "shippable"]
+    out = ["| case | method | total s | " + " | ".join(names) + " | closest_flat status | refine iters |",
+           "|---|---|---|" + "---|" * len(names) + "---|---|"]
     for r in runs_done:
-        if r["method"] != "hsis" or not r.get("ok"):
+        if not _is_hsis(r["method"]) or not r.get("ok"):
             continue
         st = r.get("stages", {})
         cells = [_f(st.get(n, {}).get("seconds"), "{:.1f}") for n in names]
         cf = st.get("closest_flat", {})
-        out.append(f"| {r['dataset']} {r['handles']} | {r['method_seconds']:.1f} | " + " | ".join(cells)
+        out.append(f"| {r['dataset']} {r['handles']} | {r['method']} | {r['method_seconds']:.1f} | "
+                   + " | ".join(cells)
                    + f" | {cf.get('status', '')} ({cf.get('iterations', '')} it) | "
                    + f"{st.get('refine', {}).get('iterations', '')} |")
     return "\n".join(out)
@@ -508,7 +545,7 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
     md.append("")
     md.append(markdown_table(rows))
     md.append("")
-    md.append("## Targets (issue 5)")
+    md.append("## Targets (issues 5 and 12)")
     md.append("")
     for what, met, detail in targets:
         md.append(f"- {_verdict(met)}: {what} — {detail}")
@@ -519,14 +556,14 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
     md.append("")
     libs = {}
     for r in runs_done:
-        if r["method"] == "hsis":
+        if _is_hsis(r["method"]):
             libs.setdefault(r.get("library") or "not recorded", []).append(f"{r['dataset']} {r['handles']}")
     md.append("Library revision of the `skin` runs (read by each run when it started; other "
               "engineers commit meanwhile): "
               + "; ".join(f"{lib}: {', '.join(cs)}" for lib, cs in libs.items()) + ".")
     md.append("")
     warn = [(f"{r['dataset']} {r['handles']}", w) for r in runs_done
-            if r["method"] == "hsis" for w in r.get("warnings", [])]
+            if _is_hsis(r["method"]) for w in r.get("warnings", [])]
     if warn:
         md.append("Warnings of `skin`: " + "; ".join(f"{c}: {w}" for c, w in warn) + ".")
         md.append("")
@@ -555,7 +592,7 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
                       "ssdr": ref.get("ssdr")})
             d["kept_in_table"] = any(
                 row["dataset"] == r["dataset"] and row["H"] == r["handles"] and row["method"] == r["method"]
-                and (r["method"] == "hsis" or f"OMP {r.get('omp_threads')} thr" in row["settings"].split(" (")[0])
+                and (_is_hsis(r["method"]) or f"OMP {r.get('omp_threads')} thr" in row["settings"].split(" (")[0])
                 for row in rows)
             wr.writerow(d)
     (out_dir / f"{name}.json").write_text(json.dumps(
@@ -580,8 +617,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="cat-poses 10 and lion-poses 10 only")
     ap.add_argument("--cases", nargs="+", help="e.g. cat-poses:10,15 lion-poses-10")
-    ap.add_argument("--methods", default="hsis,dembones-4,dembones-8",
-                    help="comma list of hsis, dembones-4, dembones-8")
+    ap.add_argument("--methods", default=",".join(METHODS),
+                    help=f"comma list of {', '.join(METHODS)}")
     ap.add_argument("--threads", default="1,2", help="OMP_NUM_THREADS settings for Dem Bones")
     ap.add_argument("--out", default="results", help="output folder (default results/)")
     ap.add_argument("--name", help="output file stem (default benchmark or benchmark-quick)")
@@ -631,7 +668,7 @@ def main(argv=None):
             info.pop("loadavg_end", None)
         raw_argv = old.get("argv", raw_argv)
         for r in done:
-            if r["method"] != "hsis" and r.get("ok"):
+            if not _is_hsis(r["method"]) and r.get("ok"):
                 first_time.setdefault((r["dataset"], r["handles"], r["method"]), r["process_seconds"])
         log(f"resuming: {len(done)} runs kept from {out_dir / name}.json")
     have = {run_key(r) for r in done}
@@ -642,7 +679,7 @@ def main(argv=None):
         env = {}
         timeout = args.timeout
         label = f"{spec['dataset']} H={spec['handles']} {spec['method']}"
-        if spec["method"] != "hsis":
+        if not _is_hsis(spec["method"]):
             env["OMP_NUM_THREADS"] = str(spec["omp_threads"])
             label += f" OMP_NUM_THREADS={spec['omp_threads']}"
             key = (spec["dataset"], spec["handles"], spec["method"])
@@ -652,7 +689,7 @@ def main(argv=None):
         log(f"[{i}/{len(planned)}] start {label}" + (f" (stopped after {timeout:.0f} s)" if timeout else ""))
         res = run_child(spec, env, timeout)
         res.update(spec)
-        if spec["method"] != "hsis" and res.get("ok"):
+        if not _is_hsis(spec["method"]) and res.get("ok"):
             key = (spec["dataset"], spec["handles"], spec["method"])
             first_time.setdefault(key, res["process_seconds"])
         done.append(res)

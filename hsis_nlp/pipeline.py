@@ -88,7 +88,10 @@ STATIC_MOTION = 1e-9
 REFINE_TOL = 1e-3
 #: stopping rule of the K-sparse / rigid alternation (stages/shippable.py)
 SHIPPABLE_TOL = 1e-4
-SHIPPABLE_MAX_ITER = 40
+SHIPPABLE_MAX_ITER = 10
+#: warm-up iterations on a quarter of the vertices first: a lower E_RMS in less time than
+#: as many iterations on every vertex (see TUNING.md)
+SHIPPABLE_WARMUP_ITER = 40
 MVES_TIME_LIMIT = 180.0
 
 
@@ -172,6 +175,7 @@ class SkinOptions:
     rigid: bool = False
     shippable_tol: float = SHIPPABLE_TOL
     shippable_max_iter: int = SHIPPABLE_MAX_ITER
+    shippable_warmup_iter: int = SHIPPABLE_WARMUP_ITER
 
 
 def skin_options(**given):
@@ -466,7 +470,7 @@ def shippable_stage(values, options, log):
     log.say("shippable", f"at most {K} influences, {kind} handles")
     res = shippable_rig(
         inp.vb, inp.Y, fit.X, fit.w, K, rigid=options.rigid, tol=options.shippable_tol,
-        max_iter=options.shippable_max_iter,
+        max_iter=options.shippable_max_iter, warmup_iter=options.shippable_warmup_iter,
         progress=lambda it, E: log.say("shippable", f"iteration {it}: E_RMS ~ "
                                        f"{inp.e_rms(E):.4f}") if it % 5 == 0 else None)
 
@@ -656,7 +660,9 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
             Handles that are a rotation (det +1) and a translation per pose
             (SSDR's Procrustes update, alternated with the weights).
         shippable_tol, shippable_max_iter : float, int
-            Stopping rule of that alternation.
+            Stopping rule of that alternation (iterations on every vertex).
+        shippable_warmup_iter : int
+            Its iterations on a random quarter of the vertices first.
 
     Returns
     -------
@@ -821,6 +827,7 @@ def _report(inputs, opts, entries, log, ev, seconds):
             "mves_time_limit": opts.mves_time_limit, "mves_rounds": opts.mves_rounds,
             "max_influences": opts.max_influences, "rigid": bool(opts.rigid),
             "shippable_tol": opts.shippable_tol, "shippable_max_iter": opts.shippable_max_iter,
+            "shippable_warmup_iter": opts.shippable_warmup_iter,
         },
         "stages": entries,
         "versions": versions(),

@@ -96,3 +96,22 @@ def test_cli_skin_writes_a_k_sparse_rigid_rig(tmp_path, anim):
     assert ((rig.weights > 0).sum(axis=1) <= 2).all()
     rep = json.loads((out / "report.json").read_text())
     assert rep["options"]["rigid"] is True and rep["stages"]["shippable"]["max_influences"] == 2
+
+
+def test_warm_up_on_a_vertex_subset_then_every_vertex(anim, monkeypatch):
+    import hsis_nlp.stages.shippable as sh
+
+    vb, Y = _normalised(anim)
+    rng = np.random.default_rng(1)
+    w = rng.dirichlet(np.ones(6), size=vb.shape[0])
+    X = np.tile(np.eye(3, 4).reshape(-1), 4)[:, None].repeat(6, axis=1)
+    monkeypatch.setattr(sh, "MIN_WARMUP_VERTICES", 10)
+    plain = shippable_rig(vb, Y, X, w, 2, rigid=True, tol=0.0, max_iter=3)
+    warm = shippable_rig(vb, Y, X, w, 2, rigid=True, tol=0.0, max_iter=3, warmup_iter=5)
+    h = np.array(warm.history)
+    assert len(h) == 4 and (np.diff(h) <= 1e-12 * h[0]).all()
+    assert not np.allclose(warm.handles, plain.handles)
+    assert ((warm.weights > 0).sum(axis=1) <= 2).all()
+    monkeypatch.setattr(sh, "MIN_WARMUP_VERTICES", 10 ** 9)  # too few vertices: no warm-up
+    skipped = shippable_rig(vb, Y, X, w, 2, rigid=True, tol=0.0, max_iter=3, warmup_iter=5)
+    np.testing.assert_allclose(skipped.handles, plain.handles)

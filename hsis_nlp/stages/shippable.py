@@ -2,9 +2,8 @@
 
 Starting from the dense HSIS rig ``(X, W)`` the alternation
 
-1. start: affine handles are the dense ones; rigid handles are a rigid fit
-   per region and pose (region = each vertex's dominant dense handle,
-   :func:`region_rigid_fit`);
+1. start: an affine (least squares) or rigid (:func:`region_rigid_fit`)
+   fit per region and pose, region = each vertex's dominant dense handle;
 2. weights: :func:`sparse_weights` (supports by the error each candidate
    handle removes: greedy at the start, add-drop swaps every ``swap_every``
    iterations, the previous support kept where nothing does better; the
@@ -29,9 +28,11 @@ from ..errors import HsisError
 from .rigid_handles import region_rigid_fit, rigid_handles
 from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
 
-#: support re-choice (swaps) every this many iterations: measured on cat-poses H=10 rigid,
-#: 40 iterations, see results/shippable.md
+#: support re-choice (swaps) every this many iterations: as good as every iteration, at a
+#: third of the cost (see TUNING.md)
 SWAP_EVERY = 3
+#: smallest vertex subset of a warm-up
+MIN_WARMUP_VERTICES = 500
 
 
 class ShippableRig(NamedTuple):
@@ -44,8 +45,8 @@ class ShippableRig(NamedTuple):
         At most K non-zeros per row, rows on the simplex.
     support : (N, K) int array
     history : list of float
-        Energy after the first weight solve and after every iteration
-        (non-increasing).
+        Energy after the first weight solve on every vertex and after every
+        iteration on every vertex (non-increasing).
     """
 
     handles: np.ndarray
@@ -55,8 +56,8 @@ class ShippableRig(NamedTuple):
 
 
 def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4,
-                  max_iter=100, max_time=None, swap_every=SWAP_EVERY, progress=None,
-                  should_stop=None):
+                  max_iter=100, max_time=None, swap_every=SWAP_EVERY, warmup_iter=0,
+                  warmup_fraction=0.25, progress=None, should_stop=None):
     """Alternate K-sparse weights and affine or rigid handles from a dense rig.
 
     Parameters
@@ -82,8 +83,14 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
         Every this many iterations the supports are re-chosen (one add-drop
         swap per vertex, :func:`swap_supports`, kept where it lowers the
         error); in between only the weights on the supports are re-solved.
+    warmup_iter : int
+        Iterations on a random ``warmup_fraction`` of the vertices first
+        (not counted in ``max_iter``; skipped when that subset would have
+        fewer than :data:`MIN_WARMUP_VERTICES`); the iterations on every
+        vertex then start from their handles (with supports chosen anew).
+    warmup_fraction : float
     progress : callable, optional
-        ``progress(iteration, energy)``.
+        ``progress(iteration, energy)`` (iterations on every vertex).
     should_stop : callable, optional
         Polled between iterations; True ends the loop with the current rig.
 
@@ -101,7 +108,27 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
     if rigid:
         X = region_rigid_fit(vb, Y, np.argmax(weights, axis=1), H)
     else:
-        X = np.array(handles, dtype=float)
+        # affine fit per region (one-hot weights): a better start than the dense handles,
+        # which the K-sparse weights cannot blend as the dense weights did
+        onehot = np.zeros_like(weights)
+        onehot[np.arange(N), np.argmax(weights, axis=1)] = 1.0
+        X = handles_given_coefficients(onehot, vb, Y)
+    n_sub = int(round(warmup_fraction * N))
+    if warmup_iter and n_sub < N and n_sub >= MIN_WARMUP_VERTICES:
+        # the warm-up iterations on a random subset of the vertices (fixed seed): the
+        # handles they find start the iterations on every vertex
+        sub = np.sort(np.random.default_rng(0).choice(N, n_sub, replace=False))
+        X, _, _ = _alternate(vb[sub], Y[sub], X, K, rigid, warmup_iter, 0.0, swap_every,
+                             max_time, None, should_stop)
+    X, sw, hist = _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every,
+                             None if max_time is None else max_time - (time.perf_counter() - t0),
+                             progress, should_stop)
+    return ShippableRig(X, sw.weights, sw.support, hist)
+
+
+def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress, should_stop):
+    """The alternation of :func:`shippable_rig` from handles ``X``: (X, SparseWeights, history)."""
+    t0 = time.perf_counter()
     sw = sparse_weights(*handle_gram(X, vb, Y), K, swaps=1)
     E = float(sw.energy.sum())
     hist = [E]
@@ -126,4 +153,4 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
             progress(it, E)
         if dec < tol or (max_time is not None and time.perf_counter() - t0 > max_time):
             break
-    return ShippableRig(X, sw.weights, sw.support, hist)
+    return X, sw, hist
