@@ -240,17 +240,12 @@ def _skin_arguments(parser):
 
 
 def _progress(quiet):
+    """The progress of a skin run on stderr (None with -q): see hsis_nlp.progress."""
     if quiet:
         return None
-    import time
+    from .progress import Progress
 
-    t0 = time.perf_counter()
-
-    def say(stage, msg):
-        sys.stderr.write(f"[{time.perf_counter() - t0:7.1f}s] {stage:<13} {msg}\n")
-        sys.stderr.flush()
-
-    return say
+    return Progress(sys.stderr)
 
 
 def _status_words(solver, status):
@@ -269,8 +264,10 @@ def _summary_table(report, out):
     w(f"{'per-vertex':<14}{st['per_vertex']['seconds']:>9.2f}  "
       f"{st['per_vertex']['degenerate_vertices']} degenerate rings\n")
     f = st["closest_flat"]
+    sched = f["solver"] == "alternating" and f["status"] == "iteration_limit"
     w(f"{'closest flat':<14}{f['seconds']:>9.2f}  {f['solver']}: "
-      f"{_status_words(f['solver'], f['status'])} ({f['iterations']} iterations), "
+      f"{_status_words(f['solver'], f['status'])}"
+      f"{'' if sched else ' (' + str(f['iterations']) + ' iterations)'}, "
       f"flat E_RMS {f['e_rms']:.4f}\n")
     m = st["mves"]
     w(f"{'mves':<14}{m['seconds']:>9.2f}  {m['rounds']} rounds "

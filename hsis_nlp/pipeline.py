@@ -296,14 +296,37 @@ class StageLog:
     """
 
     def __init__(self, progress=None, problems=None):
+        self.progress = progress
         self.say = progress or (lambda stage, message: None)
         self.warnings = []
         self.problems = problems
 
+    def _call(self, method, *args):
+        f = getattr(self.progress, method, None)
+        if f is not None:
+            f(*args)
+            return True
+        return False
+
     def warn(self, stage, message):
-        """A warning: into ``report["warnings"]`` and to the progress lines."""
+        """A warning: into ``report["warnings"]`` and to the progress lines (standing out
+        where the progress object has ``warn``, see :class:`hsis_nlp.progress.Progress`)."""
         self.warnings.append(message)
-        self.say(stage, message)
+        if not self._call("warn", stage, message):
+            self.say(stage, message)
+
+    def count(self, stage, done, total=None, message=None):
+        """A stage's counter: ``done`` of ``total`` (None: not known), with a message."""
+        if not self._call("count", stage, done, total, message) and message:
+            self.say(stage, message)
+
+    def start(self, stage):
+        """A stage begins (called by :func:`run_stages`)."""
+        self._call("start", stage)
+
+    def finish(self, stage, seconds):
+        """A stage ended after ``seconds`` (called by :func:`run_stages`)."""
+        self._call("finish", stage, seconds)
 
     def keep_problem(self, make):
         """Append ``make()`` to the problems solved, when they are kept."""
@@ -345,9 +368,23 @@ def closest_flat_stage(values, options, log):
     base = options.flat_solver.partition(":")[0]
     fopts = flat_options(options)
     if base == "alternating":
+        # the sweeps of the default schedule (see backends/alternating): a warm-up on a
+        # subsample of the vertices, whose E_RMS is the subsample's (said so), then full ones
+        from .backends.alternating import DEFAULTS as ALS
+        frac = float(fopts.get("warmup_fraction", ALS["warmup_fraction"]))
+        n_warm = int(fopts.get("warmup_iter", ALS["warmup_iter"]))
+        N = inp.rest.shape[0]
+        warm = (0 < frac < 1 and n_warm > 0
+                and int(round(frac * N)) >= int(fopts.get("warmup_min_vertices",
+                                                          ALS["warmup_min_vertices"])))
+        n_full = int(fopts.get("max_iter", ALS["max_iter"])) + (
+            0 if warm or not 0 < frac < 1 else int(round(n_warm * frac)))
+        total = (n_warm if warm else 0) + n_full
+
         def cb(it, E):
-            if it % 25 == 0:
-                log.say("closest flat", f"sweep {it}: E_RMS ~ {inp.e_rms(E):.4f}")
+            where = (f"on the warm-up's {100 * frac:.0f}% of the vertices" if warm and it <= n_warm
+                     else "on all vertices")
+            log.count("closest flat", it, total, f"E_RMS ~ {inp.e_rms(E):.4f} {where}")
         res = solve(flat, options.flat_solver, fopts, callback=cb)
     else:
         log.say("closest flat", f"{options.flat_solver} on {flat.n} variables ...")
@@ -357,8 +394,8 @@ def closest_flat_stage(values, options, log):
         # say how fast E was still falling, so that the user can judge more sweeps
         h = [e for _, e in res.history[-6:]]
         rate = (h[0] - h[-1]) / max(h[0], 1e-300) / max(len(h) - 1, 1) if len(h) > 1 else 0.0
-        log.say("closest flat", f"sweep budget used ({res.message}); E was still falling by "
-                f"{rate:.1e} per sweep: --flat-option max_iter=N for more")
+        log.say("closest flat", f"{res.iterations} sweeps (the schedule); E was still falling "
+                f"by {rate:.1e} per sweep (--flat-option max_iter=N for more)")
     elif not res.ok:
         log.warn("closest flat", f"closest flat: {res.solver} stopped with status "
                  f"{res.status.value} ({res.message}); continuing from its best point")
@@ -369,8 +406,10 @@ def closest_flat_stage(values, options, log):
     fm = flat.stage_metrics(x_flat)
     entry = {"initial_objective": flat.evaluate(flat.x0), **res.summary(), "e_rms": fm["e_rms"]}
     entry.pop("seconds", None)  # the solver's; the stage's is added by the runner
-    log.say("closest flat", f"{res.status.value} after {res.iterations} iterations, "
-            f"flat E_RMS {fm['e_rms']:.4f} (lower bound)")
+    done = (f"all {total} sweeps of the schedule" if base == "alternating"
+            and res.status is Status.ITERATION_LIMIT else res.status.value)
+    log.say("closest flat", f"{done}, flat E_RMS "
+            f"{fm['e_rms']:.4f} on all vertices (no rig on this flat does better)")
     log.keep_problem(lambda: flat)
     return W, entry
 
@@ -389,7 +428,7 @@ def mves_stage(values, options, log):
                                                        options.mves_rounds, options.mves_options,
                                                        solves, deadline),
         outlier_fraction=options.outlier_fraction, seed=options.seed, max_time=limit,
-        progress=lambda m: log.say("mves", m),
+        progress=lambda m: log.count("mves", None, None, m),
     )
     if not simplex.complete:
         log.warn("mves", f"mves: {simplex.message}")
@@ -398,6 +437,8 @@ def mves_stage(values, options, log):
     # time limit it is a capped growing round, and the time-limit warning says it all
     if simplex.complete and not last.ok:
         log.warn("mves", f"mves: ipopt stopped with status {last.status.value} ({last.message})")
+    log.say("mves", f"{simplex.message}, log volume "
+            f"{-np.linalg.slogdet(simplex.A)[1]:.4f}")
     S = np.column_stack([np.ones(H), simplex.corners])  # (H, H): [1, s_h]
     entry = {
         "rounds": len(simplex.results),
@@ -448,8 +489,9 @@ def refine_stage(values, options, log):
     fit = last_fit(values)
     X, w, hist = refine_fit(
         inp.vb, inp.Y, fit.X, fit.w, tol=options.refine_tol, max_iter=options.refine_max_iter,
-        progress=lambda it, E: log.say("refine", f"iteration {it}: E_RMS ~ "
-                                       f"{inp.e_rms(E):.4f}") if it % 5 == 0 else None,
+        progress=lambda it, E: log.count("refine", it, options.refine_max_iter,
+                                         f"E_RMS {inp.e_rms(E):.4f} (stops when an iteration "
+                                         f"gains < {options.refine_tol:g})"),
     )
     return LbsFit(X, w), {"iterations": len(hist) - 1, "initial_energy": hist[0],
                           "energy": hist[-1]}
@@ -514,10 +556,12 @@ def run_stages(inputs, options, log, stages=STAGES):
     values, entries = {"inputs": inputs}, {}
     for name, stage in stages:
         t = time.perf_counter()
+        log.start(name)
         value, entry = stage(values, options, log)
         values[name] = value
         if entry is not None:
             entries[name] = {**entry, "seconds": time.perf_counter() - t}
+            log.finish(name, entries[name]["seconds"])
     return values, entries
 
 

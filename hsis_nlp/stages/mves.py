@@ -567,8 +567,8 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
         n_out = int(out.any(axis=1).sum())
         if progress:
             progress(f"MVES round {rnd + 1}: {ws.size} points, {n_in} constraints, "
-                     f"{res.solver} {res.status.value}{' (loose)' if loose else ''} in {res.iterations} "
-                     f"iterations, log volume {-np.linalg.slogdet(A)[1] - logdet_linv:.4f}, "
+                     f"{res.solver} {res.iterations} iterations"
+                     f"{' (a growing round: capped by design)' if loose else ''}, log volume {-np.linalg.slogdet(A)[1] - logdet_linv:.4f}, "
                      f"{n_out} points outside")
         if n_out == 0:
             if loose:
