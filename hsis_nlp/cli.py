@@ -192,7 +192,8 @@ def _skin_options(parser):
     parser.add_argument("--no-refine", action="store_true",
                         help="skip Stage 5 (the plain HSIS pipeline)")
     parser.add_argument("--flat-solver", default="alternating",
-                        help="back-end of the closest-flat NLP: alternating (default), ipopt, "
+                        help="back-end of the closest-flat NLP: alternating (default), varpro "
+                        "(quasi-Newton / Gauss-Newton on the reduced problem), ipopt, "
                         "nlopt:ALGORITHM")
     parser.add_argument("--flat-option", action="append", default=[], metavar="KEY=VALUE",
                         help="option of the flat back-end (repeatable), e.g. max_iter=400")
@@ -638,7 +639,7 @@ def _solve_arguments(parser):
     parser.add_argument(
         "--solver", default="ipopt",
         help="ipopt, nlopt:ALGORITHM (LD_SLSQP, LD_MMA, LD_CCSAQ, LD_LBFGS, AUGLAG[:LOCAL]) "
-        "alternating (closest flat only) or barrier (MVES only); default ipopt",
+        "alternating or varpro (closest flat only) or barrier (MVES only); default ipopt",
     )
     parser.add_argument(
         "--option", action="append", default=[], metavar="KEY=VALUE",

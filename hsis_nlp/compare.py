@@ -43,6 +43,8 @@ COLUMNS = [
     ("evaluations", "evaluations"),
     ("seconds", "seconds"),
     ("time_limit", "time limit (s)"),
+    ("evaluations_per_second", "f / grad evals per s"),
+    ("optimality", "optimality"),
 ]
 
 
@@ -193,6 +195,11 @@ def run_one(problem, solver, options=None, label=None):
         "evaluations": int(res.evaluations),
         "seconds": float(res.seconds),
         "build_seconds": float(res.build_seconds),
+        # objective and gradient evaluations per second of the solve (what the
+        # formulation's evaluation costs, per back-end)
+        "evaluations_per_second": [res.evaluations / max(res.seconds, 1e-9),
+                                   res.gradient_evaluations / max(res.seconds, 1e-9)],
+        "optimality": None if res.optimality is None else float(res.optimality),
         "message": res.message,
         "native_status": res.native_status,
         "metrics": {k: v for k, v in metrics.items() if k != "e_rms"},
@@ -218,6 +225,8 @@ def _error_row(reason):
         "evaluations": 0,
         "seconds": 0.0,
         "build_seconds": 0.0,
+        "evaluations_per_second": None,
+        "optimality": None,
         "message": reason,
         "native_status": None,
         "metrics": {},
@@ -310,6 +319,10 @@ def _cell(key, v):
         return f"{v:.3f}"
     if key == "time_limit":
         return f"{v:g}" if v > 0 else "none"
+    if key == "optimality":
+        return f"{v:.2e}"
+    if key == "evaluations_per_second":
+        return " / ".join(f"{u:.4g}" for u in v)
     return str(v)
 
 

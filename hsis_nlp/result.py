@@ -61,6 +61,10 @@ class Result:
     multipliers : dict
         Final Lagrange multipliers where the back-end gives them
         (``lam_g`` (m,), ``lam_x`` (n,)); empty otherwise.
+    optimality : float, optional
+        The back-end's own stationarity measure at ``x`` where it has one
+        (the ``varpro`` back-end: the relative decrease one more ALS
+        half-step would give); None otherwise.
     """
 
     x: np.ndarray
@@ -78,6 +82,7 @@ class Result:
     options: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
     multipliers: dict = field(default_factory=dict)
+    optimality: float = None
 
     @classmethod
     def at(cls, problem, x, status, solver, **fields):
@@ -119,6 +124,7 @@ class Result:
             "seconds": float(self.seconds),
             "build_seconds": float(self.build_seconds),
             "options": jsonable(self.options),
+            **({} if self.optimality is None else {"optimality": float(self.optimality)}),
         }
 
     def to_json(self, include_x=True):

@@ -17,6 +17,7 @@ from hsis_nlp.result import Result, Status
 QUICK = {
     "ipopt": {"max_wall_time": 20},
     "alternating": {"max_iter": 2000, "max_time": 20},
+    "varpro": {"max_time": 20},
 }
 
 
@@ -33,7 +34,7 @@ def _problem(name):
 PROBLEMS = ["rosenbrock", "bounded_quadratic", "equality_qp", "disc", "closest_flat", "mves",
             "weights"]
 SOLVERS = ["ipopt", "nlopt:LD_SLSQP", "nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:LD_LBFGS",
-           "nlopt:AUGLAG", "alternating", "barrier"]
+           "nlopt:AUGLAG", "alternating", "barrier", "varpro"]
 #: MMA / CCSAQ / AUGLAG on the flat and the weights: correct but slow, covered elsewhere
 SLOW = {(p, s) for p in ("closest_flat", "weights")
         for s in ("nlopt:LD_MMA", "nlopt:LD_CCSAQ", "nlopt:AUGLAG")}
@@ -325,6 +326,58 @@ def test_alternating_warm_up_on_a_subsample_then_every_vertex():
     assert small.iterations == 30 + 100  # the warm-up's work (200 sweeps x 0.5) in full sweeps
     with pytest.raises(SolverError, match=r"warmup_fraction must be in \[0, 1\]"):
         solve(problem, "alternating", {"warmup_fraction": 1.5})
+
+
+def test_varpro_refuses_other_stages_and_bad_options():
+    with pytest.raises(SolverError, match="closest-flat problems only"):
+        solve(synthetic("weights"), "varpro")
+    flat = synthetic("closest_flat")
+    with pytest.raises(SolverError, match="unknown option 'max_itr'; did you mean 'max_iter'"):
+        solve(flat, "varpro", {"max_itr": 3})
+    with pytest.raises(SolverError, match="max_iter must be an integer >= 0, got 'abc'"):
+        solve(flat, "varpro", {"max_iter": "abc"})
+    with pytest.raises(SolverError, match="tol must be a finite number >= 0, got nan"):
+        solve(flat, "varpro", {"tol": float("nan")})
+    with pytest.raises(SolverError, match="method must be one of lbfgs, gauss-newton"):
+        solve(flat, "varpro", {"method": "newton"})
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "gauss-newton"])
+def test_varpro_converges_to_the_optimum(method):
+    problem = synthetic("closest_flat")
+    ref = solve(problem, "ipopt", {"tol": 1e-12})
+    als = solve(problem, "alternating", {"tol": 0, "max_iter": 100})
+    r = solve(problem, "varpro", {"method": method, "tol": 1e-12, "als_warmup_iter": 5})
+    assert r.ok and r.optimality < 1e-12, r.message
+    assert r.objective == pytest.approx(ref.objective, rel=1e-8)
+    # where ALS, 100 sweeps on, is still above the optimum
+    assert als.objective > r.objective * (1 + 1e-7)
+    assert f"optimality {r.optimality:.2e} < tol" in r.message
+    assert json.loads(r.to_json(include_x=False))["optimality"] == r.optimality
+    # a loose tolerance stops earlier, at a point that does not meet the tight one
+    loose = solve(problem, "varpro", {"method": method, "tol": 1e-3, "als_warmup_iter": 0})
+    assert loose.ok and 1e-12 < loose.optimality < 1e-3
+    assert loose.iterations < r.iterations
+
+
+def test_varpro_optimality_is_the_decrease_of_one_als_half_step():
+    from hsis_nlp.backends.varpro import _Point, orthonormal_flat
+    from hsis_nlp.bilinear import (flat_constants, flat_coordinates, handles_given_coefficients,
+                                   reconstruct)
+
+    problem = synthetic("closest_flat")
+    st = problem.structure
+    vb, Y = st.vb, st.Y
+    r = solve(problem, "varpro", {"max_iter": 3, "als_warmup_iter": 0, "tol": 0})
+    assert r.status is Status.ITERATION_LIMIT and r.iterations == 3
+    W = orthonormal_flat(st.to_W(r.x))
+    z, _ = flat_coordinates(W, vb, Y)
+    C = np.column_stack([np.ones(len(z)), z])
+    E = float(((reconstruct(W, C, vb) - Y) ** 2).sum())
+    E_half = float(((reconstruct(handles_given_coefficients(C, vb, Y), C, vb) - Y) ** 2).sum())
+    theta = _Point(W, vb, Y, flat_constants(vb, Y)).optimality
+    assert theta == pytest.approx(r.optimality, rel=1e-6)
+    assert (E - E_half) / E == pytest.approx(theta, rel=1e-5)
 
 
 def test_barrier_refuses_other_stages():

@@ -26,6 +26,7 @@ BACKENDS = {
     "nlopt": "hsis_nlp.backends.nlopt",
     "alternating": "hsis_nlp.backends.alternating",
     "barrier": "hsis_nlp.backends.barrier",
+    "varpro": "hsis_nlp.backends.varpro",
 }
 
 

@@ -1,0 +1,401 @@
+"""Variable projection for the closest flat: quasi-Newton or Gauss-Newton on the reduced problem.
+
+The flat ``W = [p, B]`` (12P, H) is the only unknown; each vertex's
+coordinates ``z_i`` are eliminated in closed form (variable projection,
+Golub-Pereyra; Ruhe-Wedin; Okatani-Deguchi's damped Wiberg). With
+``G = W.reshape(3P, 4H)`` and ``K_i = vbar_i (x) [1; z_i]`` (4H,), vertex
+``i``'s residual is ``r_i = G K_i - y_i``, its Jacobian in ``z_i`` is
+``M_i = V_i B`` (3P, H-1), and
+
+.. math::
+
+    E(W) = \\sum_i \\|r_i\\|^2, \\qquad \\tfrac12 \\nabla E = g = \\sum_i r_i K_i^T
+         = G S - Y^T K^T, \\qquad S = \\sum_i K_i K_i^T \\; (4H \\times 4H),
+
+the gradient by the envelope theorem (``z_i`` optimal). ``S`` is the ALS
+normal matrix: an ALS handle half-step is ``G - g S^{-1}``, and it lowers
+``E`` (at fixed ``z``) by exactly ``g \\cdot g S^{-1}``. Both methods here
+use ``S`` as their metric:
+
+- ``method="lbfgs"`` (default): limited-memory BFGS on the reduced
+  function, the initial inverse Hessian of every two-loop recursion being
+  ``S^{-1}`` (so its first step is an ALS step), with a backtracking Armijo
+  line search; each iteration costs one flat solve per trial point.
+- ``method="gauss-newton"``: Levenberg-Marquardt on the reduced problem.
+  Eliminating ``z`` from the joint Gauss-Newton system leaves, on ``dG``,
+  ``A(dG) = sum_i (I - Pi_i)(dG K_i) K_i^T``, ``Pi_i`` the projector on the
+  columns of ``M_i``: 3P copies of ``S`` less a rank-(H-1) projection per
+  vertex. Each step solves ``(A + lambda S)(dG) = -g`` by conjugate
+  gradients preconditioned with ``(1 + lambda) S``, matrix-free (four
+  (3P, 4H) x (4H, N) products per CG iteration).
+
+The gauge (a change of basis of ``B``, a shift of ``p`` along ``B``) is the
+null space of the reduced problem: ``W`` is held in the orthonormal gauge
+(``B^T B = I``, ``B^T p = 0``), steps are kept in ``{dW : B^T dW = 0}`` and
+``W`` is re-orthonormalised after each one.
+
+Stopping rule, the optimality measure (``Result.optimality``):
+
+.. math:: \\theta = \\frac{g \\cdot g S^{-1}}{E},
+
+the relative decrease of ``E`` that one more ALS handle half-step would
+give at the current coordinates (zero exactly at a stationary point,
+invariant to the gauge and to the scale of the data). The solve succeeds
+when ``theta < tol``. The back-end starts with ALS sweeps on a subsample
+of the vertices (``als_warmup_iter``, ``als_warmup_fraction``), which are
+cheap and cover the first, steep part.
+"""
+
+import difflib
+import time
+
+import numpy as np
+
+from ..bilinear import _augmented_gram, _flat_solve, _packed_layout, _packed_schur_solve, \
+    flat_constants
+from ..errors import SolverError
+from ..problem import BilinearLSQ
+from ..result import Result, Status
+
+DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
+            "memory": 10, "als_warmup_iter": 150, "als_warmup_fraction": 0.25,
+            "warmup_min_vertices": 1000, "seed": 0, "cg_max_iter": 50, "cg_tol": 0.1,
+            "lambda_init": 1e-3}
+#: the option that limits the wall time (seconds)
+TIME_OPTION = "max_time"
+METHODS = ("lbfgs", "gauss-newton")
+_INT = ("max_iter", "memory", "als_warmup_iter", "warmup_min_vertices", "seed", "cg_max_iter")
+_FLOAT = ("tol", "max_time", "als_warmup_fraction", "cg_tol", "lambda_init")
+#: relative ridge on each M_i^T M_i (as the closest-flat problem's)
+RIDGE = 1e-12
+#: Armijo constant and the smallest step of the backtracking line search
+ARMIJO, MIN_STEP = 1e-4, 1e-10
+
+
+def accepts(problem, algorithm=None):
+    """True for problems with a :class:`~hsis_nlp.problem.BilinearLSQ` structure (closest flats)."""
+    return isinstance(problem.structure, BilinearLSQ)
+
+
+def check_options(options, algorithm=None):
+    """The options merged over :data:`DEFAULTS`, each checked; SolverError names a bad one."""
+    opts = dict(DEFAULTS)
+    for k, v in (options or {}).items():
+        if k not in DEFAULTS:
+            close = difflib.get_close_matches(k, DEFAULTS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise SolverError(f"varpro: unknown option {k!r}{hint} (options: "
+                              f"{', '.join(sorted(DEFAULTS))})")
+        opts[k] = v
+    for k in _INT:
+        v = opts[k]
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise SolverError(f"varpro: {k} must be an integer >= 0, got {v!r}")
+    for k in _FLOAT:
+        v = opts[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(v) or v < 0:
+            raise SolverError(f"varpro: {k} must be a finite number >= 0, got {v!r}")
+    if opts["method"] not in METHODS:
+        raise SolverError(f"varpro: method must be one of {', '.join(METHODS)}, "
+                          f"got {opts['method']!r}")
+    if not 0.0 <= opts["als_warmup_fraction"] <= 1.0:
+        raise SolverError("varpro: als_warmup_fraction must be in [0, 1], got "
+                          f"{opts['als_warmup_fraction']!r}")
+    if opts["method"] == "lbfgs" and opts["memory"] < 1:
+        raise SolverError(f"varpro: memory must be >= 1 for lbfgs, got {opts['memory']!r}")
+    return opts
+
+
+def orthonormal_flat(W):
+    """The same flat as ``W = [p, B]`` (12P, H) with ``B^T B = I``, ``B^T p = 0``.
+
+    ``B = Q R`` with ``diag(R) > 0``, so nearby flats get nearby bases (no
+    sign flips); ``p`` loses its component along ``Q``. (12P, H) float array.
+    """
+    Q, R = np.linalg.qr(W[:, 1:])
+    sign = np.where(np.diag(R) < 0, -1.0, 1.0)
+    Q = Q * sign
+    return np.column_stack([W[:, 0] - Q @ (Q.T @ W[:, 0]), Q])
+
+
+class _Point:
+    """The reduced problem at one flat ``W`` (orthonormal gauge): E, g, S and the GN operator.
+
+    Parameters
+    ----------
+    W : (12P, H) float array
+    vb : (N, 4) float array
+    Y : (N, 3P) float array
+    cst : FlatConstants
+    hessian : bool
+        Keep what the Gauss-Newton operator needs (the per-vertex ``M_i^T M_i``).
+    """
+
+    def __init__(self, W, vb, Y, cst, hessian=False):
+        self.W = W
+        H = W.shape[1]
+        self.H, self.k = H, H - 1
+        self.G = W.reshape(-1, 4 * H)
+        self.B = W[:, 1:]
+        self.vbT = cst.vbT
+        N = vb.shape[0]
+        Ap = _augmented_gram(W, vb, Y, cst)
+        delta = RIDGE * Ap[-1] + 1e-300
+        if hessian and self.k:
+            off, rows, cols = _packed_layout(H)
+            inner = rows < self.k
+            MtM = np.zeros((N, self.k, self.k))
+            MtM[:, rows[inner], cols[inner]] = Ap[:off[H]][inner].T
+            MtM[:, cols[inner], rows[inner]] = Ap[:off[H]][inner].T
+            MtM[:, np.arange(self.k), np.arange(self.k)] += delta[:, None]
+            self.Minv = np.linalg.inv(MtM)
+        ones_z_one, energy = _packed_schur_solve(Ap[:-1], H, delta)
+        self.energy = float(np.maximum(energy, 0.0).sum())
+        CT = ones_z_one[:H]  # (H, N): rows [1, z]
+        self.K = (cst.vbT[:, None, :] * CT[None]).reshape(4 * H, N)
+        self.S = self.K @ self.K.T
+        self.res = self.G @ self.K - Y.T  # (3P, N)
+        self.g = self.project(self.res @ self.K.T)
+        S = self.S
+        self.Sinv = np.linalg.inv(S + (1e-14 * np.trace(S) / S.shape[0]) * np.eye(S.shape[0]))
+
+    def project(self, dG):
+        """The part of ``dG`` (3P, 4H) orthogonal to the gauge orbit, ``dW - B (B^T dW)``."""
+        dW = dG.reshape(-1, self.H)
+        return (dW - self.B @ (self.B.T @ dW)).reshape(dG.shape)
+
+    def precondition(self, dG):
+        """``dG S^{-1}``, projected (the ALS step of a gradient)."""
+        return self.project(dG @ self.Sinv)
+
+    @property
+    def optimality(self):
+        """``theta = g . g S^{-1} / E``: the relative decrease of one more ALS half-step."""
+        return float(np.vdot(self.g, self.g @ self.Sinv)) / max(self.energy, 1e-300)
+
+    def gauss_newton(self, dG):
+        """``A(dG)`` (3P, 4H): the reduced Gauss-Newton operator, projected."""
+        H = self.H
+        U = dG @ self.K  # (3P, N): dG K_i
+        T = (self.G.T @ U).reshape(4, H, -1)
+        t = np.einsum("chn,cn->hn", T[:, 1:], self.vbT)  # M_i^T dG K_i
+        s = np.einsum("nij,jn->in", self.Minv, t)
+        Ls = np.zeros((4, H, U.shape[1]))
+        Ls[:, 1:] = self.vbT[:, None, :] * s[None]
+        U -= self.G @ Ls.reshape(4 * H, -1)  # (I - Pi_i) dG K_i
+        return self.project(U @ self.K.T)
+
+
+def _pcg(pt, lam, max_iter, rtol):
+    """``(A + lam S) d = -g`` on the gauge's complement by CG preconditioned with ``(1+lam) S``.
+
+    Returns the step (3P, 4H) and the CG iterations used.
+    """
+    def op(v):
+        return pt.gauss_newton(v) + lam * pt.project(v @ pt.S)
+
+    r = -pt.g
+    d = np.zeros_like(r)
+    zz = pt.precondition(r) / (1.0 + lam)
+    q = zz.copy()
+    rz = rz0 = float(np.vdot(r, zz))
+    it = 0
+    for it in range(1, max_iter + 1):
+        Aq = op(q)
+        qAq = float(np.vdot(q, Aq))
+        if qAq <= 0:
+            break
+        a = rz / qAq
+        d += a * q
+        r -= a * Aq
+        zz = pt.precondition(r) / (1.0 + lam)
+        rz_new = float(np.vdot(r, zz))
+        if rz_new <= rtol ** 2 * rz0:
+            break
+        q = zz + (rz_new / rz) * q
+        rz = rz_new
+    return d, it
+
+
+def _lbfgs_direction(pt, memory):
+    """``-H g`` by the two-loop recursion, ``H_0 = gamma S^{-1}``, pairs transported by projection."""
+    q = pt.g.copy()
+    alphas = []
+    for s, y, rho in reversed(memory):
+        a = rho * float(np.vdot(s, q))
+        alphas.append(a)
+        q -= a * y
+    r = pt.precondition(q)
+    if memory:
+        s, y, _ = memory[-1]
+        r *= float(np.vdot(s, y)) / max(float(np.vdot(y, pt.precondition(y))), 1e-300)
+    for (s, y, rho), a in zip(memory, reversed(alphas)):
+        r += (a - rho * float(np.vdot(y, r))) * s
+    return -r
+
+
+class _Stop(Exception):
+    pass
+
+
+def solve(problem, options=None, x0=None, algorithm=None, callback=None):
+    """Variable projection on a problem with the ``flat_bilinear_lsq`` structure.
+
+    Options (:data:`DEFAULTS`): ``method`` (``"lbfgs"`` or
+    ``"gauss-newton"``), ``max_iter`` (iterations after the ALS start),
+    ``tol`` (stop when the optimality ``theta`` of the module docstring is
+    below it), ``max_time`` (seconds, the ALS start included), ``memory``
+    (L-BFGS pairs), ``als_warmup_iter`` / ``als_warmup_fraction`` /
+    ``warmup_min_vertices`` / ``seed`` (the ALS start, as the alternating
+    back-end's ``warmup_*``; 0 sweeps to start from ``x0`` itself),
+    ``cg_max_iter``, ``cg_tol``, ``lambda_init`` (Gauss-Newton).
+    ``callback(iteration, energy)`` after every iteration.
+    """
+    if not accepts(problem):
+        raise SolverError(
+            f"varpro: the {problem.stage} problem has no bilinear least-squares "
+            "structure; this back-end solves closest-flat problems only (use ipopt or nlopt)"
+        )
+    if algorithm:
+        raise SolverError(f"varpro: takes no algorithm, got {algorithm!r} (set method= instead)")
+    opts = check_options(options)
+    st = problem.structure
+    vb, Y, to_W, to_x = st.vb, st.Y, st.to_W, st.to_x
+    x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=float).ravel()
+    if x0.shape != (problem.n,) or not np.isfinite(x0).all():
+        raise SolverError(f"varpro: x0 must be {problem.n} finite values, got shape {x0.shape}")
+    t0 = time.perf_counter()
+    deadline = t0 + float(opts["max_time"])
+    hist = [(0.0, problem.evaluate(x0))]
+    W = to_W(x0)
+    als_note = "no ALS start"
+    if int(opts["als_warmup_iter"]) > 0:
+        from . import alternating
+
+        frac = float(opts["als_warmup_fraction"])
+        r = alternating.solve(problem, {
+            "max_iter": 0 if 0 < frac < 1 else int(opts["als_warmup_iter"]), "tol": 0.0,
+            "warmup_fraction": frac, "warmup_iter": int(opts["als_warmup_iter"]),
+            "warmup_min_vertices": int(opts["warmup_min_vertices"]),
+            "max_time": float(opts["max_time"]), "seed": int(opts["seed"])}, x0=x0)
+        if r.objective < hist[0][1]:
+            W = to_W(r.x)
+            hist.append((time.perf_counter() - t0, r.objective))
+        als_note = f"an ALS start ({r.message})"
+    cst = flat_constants(vb, Y)
+    gn = opts["method"] == "gauss-newton"
+    pt = _Point(orthonormal_flat(W), vb, Y, cst, hessian=gn)
+    tol = float(opts["tol"])
+    memory, lam, nu = [], float(opts["lambda_init"]), 2.0
+    status, message, it, nfe, ncg = Status.ITERATION_LIMIT, "iteration limit", 0, 1, 0
+    theta = pt.optimality
+    try:
+        for it in range(1, int(opts["max_iter"]) + 1):
+            if theta < tol:
+                it -= 1
+                status, message = Status.SUCCESS, f"optimality {theta:.2e} < tol {tol:g}"
+                break
+            if pt.energy <= 1e-30 * Y.size:
+                it -= 1
+                status, message = Status.SUCCESS, "exact fit"
+                break
+            if time.perf_counter() > deadline:
+                it -= 1
+                status, message = Status.TIME_LIMIT, f"time limit {opts['max_time']:g} s"
+                break
+            if gn:
+                pt, lam, nu, used = _gauss_newton_step(pt, vb, Y, cst, lam, nu, opts)
+                ncg += used
+                nfe += 1
+            else:
+                pt, memory, trials = _lbfgs_step(pt, vb, Y, cst, memory, int(opts["memory"]))
+                nfe += trials
+            theta = pt.optimality
+            hist.append((time.perf_counter() - t0, pt.energy))
+            if callback is not None:
+                callback(it, pt.energy)
+            if not np.isfinite(pt.energy):
+                status, message = Status.NUMERICAL_TROUBLE, "energy not finite"
+                break
+        else:
+            if theta < tol:
+                status, message = Status.SUCCESS, f"optimality {theta:.2e} < tol {tol:g}"
+    except _Stop as stop:
+        status, message = Status.NUMERICAL_TROUBLE, str(stop)
+    extra = f"; {ncg} CG iterations, lambda {lam:.1e}" if gn else ""
+    message += f" (optimality {theta:.2e}, after {als_note}{extra})"
+    seconds = time.perf_counter() - t0
+    try:
+        x = to_x(pt.W)
+    except Exception as exc:  # the flat left the chart: report, keep the start
+        return Result(x=x0, objective=problem.evaluate(x0),
+                      constraint_violation=problem.constraint_violation(x0),
+                      status=Status.ERROR, solver="varpro", native_status="error",
+                      message=str(exc), iterations=it, evaluations=nfe, seconds=seconds,
+                      options=opts, history=hist)
+    return Result(
+        x=x,
+        objective=problem.evaluate(x),
+        constraint_violation=problem.constraint_violation(x),
+        status=status,
+        solver="varpro",
+        native_status=status.value,
+        message=message,
+        iterations=it,
+        evaluations=nfe,
+        gradient_evaluations=nfe,
+        seconds=seconds,
+        options=opts,
+        history=hist,
+        optimality=theta,
+    )
+
+
+def _lbfgs_step(pt, vb, Y, cst, memory, m):
+    """One L-BFGS iteration with backtracking; the new point, memory and flat solves used."""
+    d = _lbfgs_direction(pt, memory)
+    gd = float(np.vdot(pt.g, d))
+    if not gd < 0:  # not a descent direction: restart from the ALS step
+        memory = []
+        d = -pt.precondition(pt.g)
+        gd = float(np.vdot(pt.g, d))
+    step, trials = 1.0, 0
+    while True:
+        trials += 1
+        new = _Point(orthonormal_flat(pt.W + step * d.reshape(pt.W.shape)), vb, Y, cst)
+        # E = sum ||r||^2 has gradient 2 g
+        if new.energy <= pt.energy + ARMIJO * 2.0 * step * gd:
+            break
+        step *= 0.5
+        if step < MIN_STEP:
+            if memory:  # drop the curvature pairs, try the ALS step
+                return _lbfgs_step(pt, vb, Y, cst, [], m)
+            raise _Stop("line search failed along the ALS step")
+    s = new.project(new.G - pt.G)
+    y = new.g - new.project(pt.g)
+    sy = float(np.vdot(s, y))
+    memory = [(new.project(a), new.project(b), c) for a, b, c in memory]
+    if sy > 1e-12 * np.sqrt(float(np.vdot(s, s)) * float(np.vdot(y, y))):
+        memory.append((s, y, 1.0 / sy))
+        memory = memory[-m:]
+    return new, memory, trials
+
+
+def _gauss_newton_step(pt, vb, Y, cst, lam, nu, opts):
+    """One Levenberg-Marquardt iteration (Nielsen's damping update)."""
+    d, used = _pcg(pt, lam, int(opts["cg_max_iter"]), float(opts["cg_tol"]))
+    pred = -(2.0 * float(np.vdot(pt.g, d)) + float(np.vdot(d, pt.gauss_newton(d))))
+    Wt = pt.W + d.reshape(pt.W.shape)
+    Et = float(_flat_solve(Wt, vb, Y, RIDGE, cst)[1].sum())
+    rho = (pt.energy - Et) / pred if pred > 0 else -1.0
+    if rho > 1e-4 and np.isfinite(Et):
+        pt = _Point(orthonormal_flat(Wt), vb, Y, cst, hessian=True)
+        lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        nu = 2.0
+    else:
+        lam *= nu
+        nu *= 2.0
+        if lam > 1e16:
+            raise _Stop("Levenberg-Marquardt damping above 1e16: no descent")
+    return pt, lam, nu, used
