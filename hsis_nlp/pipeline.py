@@ -55,6 +55,7 @@ FLAT_DEFAULTS = {
     "alternating": {"max_iter": 10, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
                     "warmup_iter": 250},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
+    "varpro": {"max_time": 60.0},
 }
 #: the constraints are linear: IPOPT may keep their Jacobians (faster, see TUNING.md)
 MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive",
@@ -408,6 +409,8 @@ def closest_flat_stage(values, options, log):
     entry.pop("seconds", None)  # the solver's; the stage's is added by the runner
     done = (f"all {total} sweeps of the schedule" if base == "alternating"
             and res.status is Status.ITERATION_LIMIT else res.status.value)
+    if res.optimality is not None:
+        done += f" (optimality {res.optimality:.1e})"
     log.say("closest flat", f"{done}, flat E_RMS "
             f"{fm['e_rms']:.4f} on all vertices (no rig on this flat does better)")
     log.keep_problem(lambda: flat)
