@@ -201,7 +201,10 @@ def worker(spec_path, result_path):
         out["rss_before_method_mib"] = _maxrss_mib()
         H = int(spec["handles"])
         if _is_hsis(spec["method"]):
-            rig = _run_hsis(rest, poses, faces, H, out, **HSIS_METHODS[spec["method"]])
+            opts = dict(HSIS_METHODS[spec["method"]])
+            if "flat_solver" in spec:  # benchmarks/flat.py
+                opts.update(flat_solver=spec["flat_solver"], flat_options=spec.get("flat_options"))
+            rig = _run_hsis(rest, poses, faces, H, out, **opts)
         else:
             rig = _run_dembones(rest, poses, faces, H, int(spec["nnz"]), out)
         out["rss_after_method_mib"] = _maxrss_mib()

@@ -340,6 +340,9 @@ def test_varpro_refuses_other_stages_and_bad_options():
         solve(flat, "varpro", {"tol": float("nan")})
     with pytest.raises(SolverError, match="method must be one of lbfgs, gauss-newton"):
         solve(flat, "varpro", {"method": "newton"})
+    # values from the command line arrive as text
+    r = solve(flat, "varpro", {"tol": "1e-7", "max_iter": "2", "method": "gauss-newton"})
+    assert r.options["tol"] == 1e-7 and r.options["max_iter"] == 2 and r.iterations <= 2
 
 
 @pytest.mark.parametrize("method", ["lbfgs", "gauss-newton"])

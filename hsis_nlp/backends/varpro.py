@@ -79,8 +79,11 @@ def accepts(problem, algorithm=None):
 
 def check_options(options, algorithm=None):
     """The options merged over :data:`DEFAULTS`, each checked; SolverError names a bad one."""
+    from . import coerce_option
+
     opts = dict(DEFAULTS)
     for k, v in (options or {}).items():
+        v = coerce_option(v)  # "100" -> 100, "1e-7" -> 1e-07 (command-line values)
         if k not in DEFAULTS:
             close = difflib.get_close_matches(k, DEFAULTS, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
