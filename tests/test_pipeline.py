@@ -67,14 +67,14 @@ def test_refinement_does_not_increase_the_error(small):
 def test_varpro_flat_reports_its_convergence(small):
     lines = []
     kw = dict(handles=3, refine=False)
-    rig, report = skin(small.rest, small.poses, small.faces, flat_solver="varpro",
+    rig, report = skin(small, flat_solver="varpro",
                        flat_options={"tol": 1e-10}, progress=lambda s, m: lines.append(m), **kw)
     flat = report["stages"]["closest_flat"]
     assert flat["solver"] == "varpro" and flat["status"] == "success"
     assert flat["optimality"] < 1e-10 and flat["options"]["tol"] == 1e-10
     assert any(m.startswith("success (optimality") for m in lines), lines
     # at least as low a flat as the default's sweep budget
-    _, als = skin(small.rest, small.poses, small.faces, **kw)
+    _, als = skin(small, **kw)
     assert report["flat_lower_bound_e_rms"] <= als["flat_lower_bound_e_rms"] + 1e-9
     assert "optimality" not in als["stages"]["closest_flat"]
 
