@@ -517,7 +517,8 @@ def test_a_time_limit_reaches_each_backend_through_its_declared_option():
     from hsis_nlp.compare import solver_options
 
     for solver, key in (("ipopt", "max_wall_time"), ("nlopt:LD_SLSQP", "maxtime"),
-                        ("alternating", "max_time"), ("barrier", "max_time")):
+                        ("alternating", "max_time"), ("barrier", "max_time"),
+                        ("varpro", "max_time")):
         assert solver_options(solver, time_limit=3) == {key: 3.0}
     # a time limit of almost nothing stops the flat's sweeps: the option is the one used
     r = solve(synthetic("closest_flat"), "alternating",
