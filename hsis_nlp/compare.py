@@ -42,9 +42,9 @@ COLUMNS = [
     ("iterations", "iterations"),
     ("evaluations", "evaluations"),
     ("seconds", "seconds"),
-    ("time_limit", "time limit (s)"),
     ("evaluations_per_second", "f / grad evals per s"),
     ("optimality", "optimality"),
+    ("time_limit", "time limit (s)"),
 ]
 
 
