@@ -52,6 +52,17 @@ FULL_CASES = [
     ("horse-gallop", 10), ("horse-gallop", 20), ("horse-gallop", 30),
 ]
 QUICK_CASES = [("cat-poses", 10), ("lion-poses", 10)]
+
+#: long and large animations from the project's own generator (hsis_nlp.synthetic,
+#: creature shape, a ground-truth affine rig of 20 handles, noise 1e-4 of the diagonal):
+#: name -> make_animation arguments. Use as cases, e.g. ``--cases gen-10k-400:20``.
+GENERATED = {
+    "gen-10k-400": {"resolution": 62, "n_poses": 400, "n_handles": 20, "noise": 1e-4,
+                    "seed": 1},  # 10,069 vertices x 400 poses
+    "gen-40k-50": {"resolution": 124, "n_poses": 50, "n_handles": 20, "noise": 1e-4,
+                   "seed": 1},  # 40,892 vertices x 50 poses
+}
+GENERATED_CASES = [("gen-10k-400", 20), ("gen-40k-50", 20)]
 #: the full benchmark runs the cases that the targets name first, so that a
 #: partial run still checks them; the table keeps the FULL_CASES order
 RUN_ORDER = [
@@ -195,7 +206,14 @@ def worker(spec_path, result_path):
         from hsis_nlp.data import dataset_paths
 
         t = time.perf_counter()
-        rest, faces, poses = load_animation(*dataset_paths(spec["dataset"]))
+        if spec["dataset"] in GENERATED:
+            from hsis_nlp.synthetic import make_animation
+
+            anim = make_animation(**GENERATED[spec["dataset"]])
+            rest, faces, poses = anim.rest, anim.faces, anim.poses
+            del anim
+        else:
+            rest, faces, poses = load_animation(*dataset_paths(spec["dataset"]))
         out["load_seconds"] = time.perf_counter() - t
         out["n_vertices"], out["n_poses"] = int(rest.shape[0]), int(poses.shape[0])
         out["rss_before_method_mib"] = _maxrss_mib()

@@ -385,8 +385,34 @@ def handles_given_coefficients(C, vb, Y, ridge=1e-12):
                               np.ascontiguousarray(vb.T, dtype=float), Y, ridge)
 
 
+#: bytes of the (n, 3P, H) per-vertex matrices that the kernels below form at a time
+BLOCK_BYTES = 32 * 2 ** 20
+
+
+def vertex_blocks(N, per_vertex_bytes, block_bytes=None):
+    """Slices of ``range(N)`` whose per-vertex arrays stay within ``block_bytes``.
+
+    Parameters
+    ----------
+    N : int
+    per_vertex_bytes : int
+        Bytes one vertex needs.
+    block_bytes : int, optional
+        Default :data:`BLOCK_BYTES`.
+
+    Returns
+    -------
+    list of slice
+    """
+    n = max(1, int((block_bytes or BLOCK_BYTES) // max(int(per_vertex_bytes), 1)))
+    return [slice(a, min(a + n, N)) for a in range(0, N, n)] or [slice(0, 0)]
+
+
 def reconstruct(W, C, vb):
     """``V_i W c_i`` for every vertex: (N, 3P) float array.
+
+    Formed a block of vertices at a time (:func:`vertex_blocks`): the same
+    products as one (N, 3P, H) array, without holding it.
 
     Parameters
     ----------
@@ -394,7 +420,45 @@ def reconstruct(W, C, vb):
     C : (N, H) float array
     vb : (N, 4) float array
     """
-    return (vertex_matrices(W, vb) @ C[..., None])[..., 0]
+    N, H = C.shape
+    R = W.shape[0] // 4
+    out = np.empty((N, R))
+    for b in vertex_blocks(N, 8 * R * H):
+        out[b] = (vertex_matrices(W, vb[b]) @ C[b][..., None])[..., 0]
+    return out
+
+
+def lbs_grams(X, vb, Y):
+    r"""Per-vertex normal equations of the weights: ``Q_i = G_i^T G_i``, ``q_i = G_i^T y_i``.
+
+    ``G_i = V_i X`` is never formed: with ``W = [0, X]`` the augmented Gram
+    matrix of :func:`_augmented_gram` is ``[[Q_i, -q_i], [-q_i^T, ||y_i||^2]]``
+    (O(N H^2) memory instead of O(N P H)).
+
+    Parameters
+    ----------
+    X : (12P, H) float array
+        Handle points.
+    vb : (N, 4) float array
+    Y : (N, 3P) float array
+
+    Returns
+    -------
+    Q : (N, H, H) float array
+    q : (N, H) float array
+    yy : (N,) float array
+    """
+    H = X.shape[1]
+    W = np.column_stack([np.zeros(X.shape[0]), X])
+    off, rows, cols = _packed_layout(H + 1)
+    Ap = _augmented_gram(W, vb, Y)[:off[H + 1]]
+    N = vb.shape[0]
+    inner = rows < H
+    Q = np.empty((N, H, H))
+    Q[:, rows[inner], cols[inner]] = Ap[inner].T
+    Q[:, cols[inner], rows[inner]] = Ap[inner].T
+    last = off[1:H + 1] - 1  # row H of columns 0..H-1
+    return Q, -Ap[last].T.copy(), Ap[off[H + 1] - 1].copy()
 
 
 def flat_energy(W, vb, Y, constants=None, ridge=1e-12):

@@ -32,9 +32,10 @@ import numpy as np
 
 from . import __version__
 from .backends import check_options, solve, time_option
-from .bilinear import flat_coordinates, orthonormal_gauge, vertex_matrices
+from .bilinear import flat_coordinates, orthonormal_gauge
 from .errors import HsisError
 from .metrics import evaluate
+from .memory import estimate_peak_mib, memory_warning
 from .mesh import animation_arrays, one_ring
 from .normalised import normalisation, transforms_to_input_units
 from .result import Status
@@ -44,7 +45,7 @@ from .stages.closest_flat import closest_flat_problem, initial_flat
 from .stages.mves import enclosing_simplex
 from .stages.per_vertex import homogeneous, per_vertex_transforms, stacked_positions
 from .stages.refine import refine as refine_fit
-from .stages.weights import solve_weights
+from .stages.weights import solve_weights_lbs
 from .threads import limited_threads
 from .versions import versions
 
@@ -439,7 +440,8 @@ def mves_stage(values, options, log):
     # the last solve is the strict final one only when every point was enclosed; after the
     # time limit it is a capped growing round, and the time-limit warning says it all
     if simplex.complete and not last.ok:
-        log.warn("mves", f"mves: ipopt stopped with status {last.status.value} ({last.message})")
+        log.warn("mves", f"mves: {last.solver} stopped with status {last.status.value} "
+                 f"({last.message})")
     log.say("mves", f"{simplex.message}, log volume "
             f"{-np.linalg.slogdet(simplex.A)[1]:.4f}")
     S = np.column_stack([np.ones(H), simplex.corners])  # (H, H): [1, s_h]
@@ -470,10 +472,8 @@ def weights_stage(values, options, log):
     """Stage 4: the least-squares weights on the simplex for the handles found."""
     inp = values["inputs"]
     fit = last_fit(values)
-    G = vertex_matrices(fit.X, inp.vb)
-    w, sweeps, conv = solve_weights(G, inp.Y, w0=fit.w)
-    E4 = float(((np.einsum("nrh,nh->nr", G, w) - inp.Y) ** 2).sum())
-    del G  # (N, 3P, H): the largest array of the stage; refine makes its own
+    # from per-vertex Gram terms, a block of vertices at a time: no (N, 3P, H) array
+    w, sweeps, conv, E4 = solve_weights_lbs(fit.X, inp.vb, inp.Y, w0=fit.w)
     log.say("weights", f"{sweeps} active-set sweeps, E_RMS ~ {inp.e_rms(E4):.4f}")
 
     def problem():
@@ -736,6 +736,12 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         t_all = time.perf_counter()
         inputs = SkinInputs.of(rest, poses, faces, opts.handles)
         log = StageLog(progress, problems_out)
+        P, N, _ = inputs.poses.shape
+        too_big = memory_warning(N, P, inputs.H)
+        if too_big:  # before any work: the user can stop it now
+            log.warn("memory", too_big)
+        else:
+            log.say("memory", f"about {estimate_peak_mib(N, P, inputs.H):,.0f} MiB estimated")
         values, entries = run_stages(inputs, opts, log)
         fit = last_fit(values)
         P = inputs.poses.shape[0]

@@ -567,3 +567,24 @@ def test_ipopt_options_come_from_ipopt():
     # command-line strings are converted, and casadi.* plugin options pass through
     opts = check_options("ipopt", {"max_iter": "100", "casadi.print_time": True})
     assert opts["max_iter"] == 100 and opts["print_level"] == 0
+
+
+def test_barrier_regulariser_is_bounded_by_the_simplex_metric():
+    from hsis_nlp.backends.barrier import _regularised_cholesky
+
+    # the Hessian of -log|det A| plus the metric ||A^{-1} dA||^2 is positive semi-definite:
+    # an indefinite K (a tiny constraint part) is factored with delta <= 1
+    rng = np.random.default_rng(5)
+    k = 4
+    A = rng.standard_normal((k, k))
+    Ai = np.linalg.inv(A)
+    Hf = np.einsum("cg,dh->hcgd", Ai, Ai).reshape(k * k, k * k)
+    G = np.einsum("hg,cd->hcgd", Ai.T @ Ai, np.eye(k)).reshape(k * k, k * k)
+    assert np.linalg.eigvalsh(Hf).min() < -1e-3  # not convex
+    assert np.linalg.eigvalsh(Hf + G).min() > -1e-10
+    K = Hf + 1e-8 * np.eye(k * k)
+    L, delta = _regularised_cholesky(K, 0.0, G)
+    assert L is not None and 0 < delta <= 1.0 + 1e-6
+    np.testing.assert_allclose(L @ L.T, K + delta * G, atol=1e-9)
+    L2, d2 = _regularised_cholesky(K, 0.0)  # the identity rule still works
+    assert L2 is not None and d2 > 0

@@ -267,3 +267,27 @@ def test_cli_refuses_a_misspelt_flat_option(tmp_path, small, capsys):
     assert code == 2
     assert "did you mean 'max_iter'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_run_that_would_not_fit_in_memory_is_warned_before_any_work(monkeypatch):
+    from hsis_nlp import memory, pipeline
+
+    # the estimate grows with the input and the handles
+    small = memory.estimate_peak_mib(1000, 10, 10)
+    assert memory.estimate_peak_mib(10000, 400, 20) > 10 * small > memory.BASE_MIB * 10
+    assert memory.memory_warning(1000, 10, 10, available=1e9) is None
+    msg = memory.memory_warning(40000, 400, 30, available=100.0)
+    assert "MiB" in msg and "N=40000" in msg and "fewer poses" in msg
+    assert memory.available_mib("/nonexistent/meminfo") is None
+    anim = make_animation(n_handles=3, n_poses=3, shape="tube", resolution=8, seed=0)
+    seen = []
+
+    def stop_before_the_stages(inputs, options, log):
+        seen.append(list(log.warnings))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(memory, "available_mib", lambda meminfo=None: 1.0)
+    monkeypatch.setattr(pipeline, "run_stages", stop_before_the_stages)
+    with pytest.raises(KeyboardInterrupt):
+        skin(anim, handles=3)
+    assert seen and any(w.startswith("memory: this run needs about") for w in seen[0])

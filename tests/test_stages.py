@@ -269,3 +269,46 @@ def test_flat_kernels_do_not_depend_on_the_gauge(anim):
     Wq, R, c = orthonormal_gauge(Wb)
     np.testing.assert_allclose(Wq[:, 1:].T @ Wq[:, 1:], np.eye(3), atol=1e-12)
     np.testing.assert_allclose(Wq[:, 1:].T @ Wq[:, 0], 0.0, atol=1e-12)
+
+
+def test_weights_from_gram_terms_match_the_per_vertex_matrices(monkeypatch):
+    from hsis_nlp import bilinear
+    from hsis_nlp.bilinear import lbs_grams, reconstruct, vertex_matrices
+    from hsis_nlp.stages.weights import lbs_energy, solve_weights, solve_weights_lbs
+
+    rng = np.random.default_rng(7)
+    N, P, H = 300, 5, 6
+    vb = np.column_stack([rng.standard_normal((N, 3)), np.ones(N)])
+    X = rng.standard_normal((12 * P, H))
+    Y = rng.standard_normal((N, 3 * P))
+    G = vertex_matrices(X, vb)
+    Q, q, yy = lbs_grams(X, vb, Y)
+    np.testing.assert_allclose(Q, np.einsum("nrh,nrk->nhk", G, G), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(q, np.einsum("nrh,nr->nh", G, Y), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(yy, (Y ** 2).sum(axis=1), rtol=1e-12)
+    w_ref, _, conv_ref = solve_weights(G, Y)
+    # small blocks: several of them, and the same weights and energy as all at once
+    monkeypatch.setattr(bilinear, "BLOCK_BYTES", 8 * 4 * H * H * 64)
+    w, sweeps, conv, E = solve_weights_lbs(X, vb, Y)
+    assert conv.all() and conv_ref.all() and sweeps >= 1
+    np.testing.assert_allclose(w, w_ref, atol=1e-9)
+    E_ref = float(((np.einsum("nrh,nh->nr", G, w_ref) - Y) ** 2).sum())
+    assert E == pytest.approx(E_ref, rel=1e-9)
+    assert lbs_energy(X, w, vb, Y) == pytest.approx(E_ref, rel=1e-9)
+    # reconstruct by blocks: bit-identical to the one-array product
+    full = (G @ w[..., None])[..., 0]
+    np.testing.assert_array_equal(reconstruct(X, w, vb), full)
+
+
+def test_per_vertex_transforms_by_blocks_are_the_same_arithmetic(monkeypatch):
+    from hsis_nlp import bilinear
+
+    anim = make_animation(n_handles=4, n_poses=5, shape="creature", resolution=12, seed=3,
+                          noise=1e-3)
+    adj = one_ring(anim.faces, anim.rest.shape[0])
+    whole = per_vertex_transforms(anim.rest, anim.poses, adj, faces=anim.faces)
+    assert whole.augmented.any()  # the normal points (and their pose blocks) are exercised
+    monkeypatch.setattr(bilinear, "BLOCK_BYTES", 1)  # one vertex / one pose per block
+    blocks = per_vertex_transforms(anim.rest, anim.poses, adj, faces=anim.faces)
+    np.testing.assert_array_equal(blocks.x, whole.x)
+    np.testing.assert_array_equal(blocks.residual, whole.residual)

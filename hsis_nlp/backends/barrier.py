@@ -46,8 +46,9 @@ TIME_OPTION = "max_time"
 #: multipliers are kept within [mu / (CLIP w), CLIP mu / w] of the central path (IPOPT's
 #: kappa_Sigma safeguard): a multiplier far off it makes the Newton matrix useless
 MULTIPLIER_CLIP = 1e10
-#: mu falls to max(mu_end, min(MU_FACTOR mu, mu ** MU_POWER)) (IPOPT's monotone rule)
-MU_FACTOR, MU_POWER = 0.2, 1.5
+#: mu falls to max(mu_end, min(MU_FACTOR mu, mu ** MU_POWER)); a linear decrease (power 1):
+#: IPOPT's superlinear 1.5 left final rounds crawling along the boundary (see TUNING.md)
+MU_FACTOR, MU_POWER = 0.2, 1.0
 #: the last mu is tol / max(MU_END_PAIRS, m): the objective is within ~ m mu of the KKT point
 MU_END_PAIRS = 10.0
 #: Armijo constant of the backtracking search on the barrier function
@@ -132,7 +133,6 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
             raise SolverError("barrier: lam_g0 holds NaN or Inf; pass finite multipliers or none")
     theta = _theta_from_x(x0, H)
     Z = np.column_stack([z, np.ones(N)])
-    ZZ = (Z[:, :, None] * Z[:, None, :]).reshape(N, H * H)
     t0 = time.perf_counter()
 
     def weights(th):
@@ -201,14 +201,18 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         phi = -ld - mu * log_barrier(W)
         Wsafe = np.where(mask, W, 1.0)
         sig = np.where(mask, lam / Wsafe, 0.0)
-        S = (sig.T @ ZZ).reshape(H, H, H)
-        K = np.kron(np.ones((k, k)), S[k])
-        K4 = K.reshape(k, H, k, H)
-        for h in range(k):
-            K4[h, :, h, :] += S[h]
+        S = _pair_grams(sig, Z)
+        K4 = np.empty((k, H, k, H))
+        K4[:] = S[k][None, :, None, :]
+        ar = np.arange(k)
+        K4[ar, :, ar, :] += S[:k]
         # Hessian of -log|det A|: Ai[c, g] Ai[d, h] at ((h, c), (g, d))
         K4[:, :k, :, :k] += np.einsum("cg,dh->hcgd", Ai, Ai)
-        L, delta = _regularised_cholesky(K, delta)
+        K = K4.reshape(k * H, k * H)
+        # its regulariser: the metric ||A^{-1} dA||^2 (AiTAi[h, g] at ((h, c), (g, c)))
+        G4 = np.zeros((k, H, k, H))
+        G4[:, ar, :, ar] = (Ai.T @ Ai)[None]
+        L, delta = _regularised_cholesky(K, delta, G4.reshape(k * H, k * H))
         if L is None:
             status, message = Status.NUMERICAL_TROUBLE, "Newton matrix could not be regularised"
             break
@@ -243,25 +247,64 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
                    _multipliers(theta, lam, mask, Z))
 
 
-def _regularised_cholesky(K, delta):
-    """Cholesky of ``K + delta I`` with the least ``delta`` tried (IPOPT's inertia rule)."""
+def _pair_grams(sig, Z):
+    """``S_h = sum_i sig_ih zh_i zh_i^T`` (H, H, H) without an (N, H^2) array.
+
+    Parameters
+    ----------
+    sig : (N, H) float array
+    Z : (N, H) float array
+        ``zh_i = [z_i; 1]``.
+    """
+    H = sig.shape[1]
+    S = np.empty((H, H, H))
+    for h in range(H):
+        np.dot(Z.T * sig[:, h], Z, out=S[h])
+    return S
+
+
+def _regularised_cholesky(K, delta, G=None):
+    r"""Cholesky factor of ``K + delta G`` with the least ``delta`` tried.
+
+    ``G`` is the metric ``||A^{-1} dA||^2`` of the simplex map: with ``M =
+    A^{-1} dA`` the Hessian of ``-log|det A|`` is ``tr(M M)`` and ``tr(M M) +
+    tr(M^T M) = ||M + M^T||^2 / 2 >= 0``, so ``K + G`` is positive definite
+    whenever the constraint part of ``K`` is and ``delta`` never needs to
+    exceed 1 (a few factorisations at most). Without ``G`` the identity is
+    used (IPOPT's inertia rule, DELTA_*). ``delta`` starts at a third of the
+    last one.
+
+    Returns
+    -------
+    L : (n, n) float array or None
+        None when ``K`` is not finite or no ``delta`` worked.
+    delta : float
+    """
     n = K.shape[0]
     if not np.isfinite(K).all():  # np.linalg.cholesky returns NaN for NaN without failing
         return None, delta
-    if delta == 0.0:
-        try:
-            return np.linalg.cholesky(K), 0.0
-        except np.linalg.LinAlgError:
-            delta = DELTA_FIRST
+    identity = G is None
+    if identity:
+        G = np.eye(n)
+        top = DELTA_MAX * max(float(np.abs(np.diag(K)).max()), 1.0)
     else:
-        delta = max(delta / DELTA_SHRINK, DELTA_MIN)
-    scale = max(float(np.abs(np.diag(K)).max()), 1.0)
-    while delta < DELTA_MAX * scale:
+        top = 1.0 + 1e-9  # K + G is positive definite (see above) up to round-off
+        G = G + 1e-12 * max(float(np.abs(np.diag(G)).max()), 1e-300) * np.eye(n)
+    d = delta / DELTA_SHRINK if delta >= 3e-8 else 0.0
+    while True:
         try:
-            return np.linalg.cholesky(K + delta * np.eye(n)), delta
+            L = np.linalg.cholesky(K + d * G if d > 0 else K)
+            if np.isfinite(L).all():
+                return L, d
         except np.linalg.LinAlgError:
-            delta *= DELTA_GROW if delta > DELTA_FIRST else DELTA_GROW_SMALL
-    return None, delta
+            pass
+        if d >= top:
+            break
+        d = min(max(30.0 * d, DELTA_FIRST), top)
+    if identity:
+        return None, delta
+    # round-off at delta = 1: the identity rule as the last resort
+    return _regularised_cholesky(K + G, 0.0, None)
 
 
 def _cho_solve(L, r):

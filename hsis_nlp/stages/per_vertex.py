@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..bilinear import vertex_blocks
+
 
 @dataclass
 class PerVertexTransforms:
@@ -152,7 +154,11 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
         A.data[:] = 1.0
         G, sigma2 = _ring_sigma(A, vb)
         sigma = np.where(degenerate, sigma2, sigma)
-    R = (A @ (vb[:, :, None] * Y[:, None, :]).reshape(N, -1)).reshape(N, 4, 3 * P)
+    # ring sums R_i = sum_j vbar_j y_j^T (N, 4, 3P), one homogeneous coordinate at a time:
+    # no second (N, 4, 3P) array for the products
+    R = np.empty((N, 4, 3 * P))
+    for c in range(4):
+        R[:, c, :] = A @ (vb[:, c:c + 1] * Y)
     augmented = np.zeros(N, bool)
     if faces is not None:
         planar = np.where(sigma < planar_tol)[0]
@@ -162,11 +168,16 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
             rad = np.sqrt(np.maximum(np.trace(G[planar, :3, :3], axis1=1, axis2=2) / cnt
                                      - (mean ** 2).sum(axis=1), 1e-300))
             n0 = vertex_normals(rest, faces)[planar]
-            n1 = vertex_normals(poses, faces)[:, planar]  # (P, k, 3)
+            # (P, k, 3), a few poses at a time: the face arrays of all poses at once
+            # were the peak of the stage (several (P, F, 3) arrays)
+            n1 = np.empty((P, planar.size, 3))
+            for b in vertex_blocks(P, 8 * 3 * 12 * faces.shape[0]):
+                n1[b] = vertex_normals(poses[b], faces)[:, planar]
             vq = homogeneous(rest[planar] + rad[:, None] * n0)
             yq = stacked_positions(poses[:, planar] + rad[None, :, None] * n1)
             G[planar] += vq[:, :, None] * vq[:, None, :]
-            R[planar] += vq[:, :, None] * yq[:, None, :]
+            for c in range(4):  # one (k, 3P) product at a time, not (k, 4, 3P) twice
+                R[planar, c, :] += vq[:, c:c + 1] * yq
             augmented[planar] = np.linalg.norm(n0, axis=1) > 0
     # solve in ring-centred coordinates u = S vbar, S = [[I, -m], [0, 1]] (m the
     # ring mean): G_c = S G S^T is well conditioned, and T^T = S^T T_c^T
@@ -174,7 +185,6 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
     S = np.tile(np.eye(4), (N, 1, 1))
     S[:, :3, 3] = -m
     Gc = S @ G @ S.transpose(0, 2, 1)
-    Rc = S @ R
     scale = np.trace(Gc, axis1=1, axis2=2)[:, None, None]
     reg = ridge * scale * np.eye(4)
     still = (sigma < degenerate_tol) & ~augmented
@@ -183,13 +193,21 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
         # gives the minimum-norm fit instead of an arbitrary one
         lin = np.diag([1.0, 1.0, 1.0, 0.0])
         reg = reg + (still * 1e-3)[:, None, None] * scale * lin
-    T = S.transpose(0, 2, 1) @ np.linalg.solve(Gc + reg, Rc)  # (N, 4, 3P)
-    x = np.ascontiguousarray(T.transpose(0, 2, 1).reshape(N, 12 * P))
     # ring residual: sum_j ||Y_j - T^T vb_j||^2 = sum ||Y_j||^2 - 2 tr(T^T R) + tr(T^T G T)
     yy = A @ (Y ** 2).sum(axis=1)
     if augmented.any():
         yy[planar] += (yq ** 2).sum(axis=1)
-    res = yy - 2 * np.einsum("nck,nck->n", T, R) + np.einsum("nck,ncd,ndk->n", T, G, T)
+    x = np.empty((N, 12 * P))
+    res = np.empty(N)
+    # a block of vertices at a time (the same per-vertex products): only R and x are
+    # (N, 12P) arrays
+    for b in vertex_blocks(N, 8 * 4 * 12 * P):
+        Sb = S[b]
+        T = Sb.transpose(0, 2, 1) @ np.linalg.solve(Gc[b] + reg[b], Sb @ R[b])  # (n, 4, 3P)
+        x[b] = T.transpose(0, 2, 1).reshape(-1, 12 * P)
+        res[b] = (yy[b] - 2 * np.einsum("nck,nck->n", T, R[b])
+                  + np.einsum("nck,ncd,ndk->n", T, G[b], T))
+    del R
     cnt = np.asarray(A.sum(axis=1)).ravel()
     residual = np.sqrt(np.maximum(res, 0.0) / (cnt * 3 * P))
     return PerVertexTransforms(x, residual, sigma, degenerate, augmented)

@@ -10,8 +10,8 @@ import time
 
 import numpy as np
 
-from ..bilinear import handles_given_coefficients, vertex_matrices
-from .weights import solve_weights
+from ..bilinear import handles_given_coefficients
+from .weights import lbs_energy, solve_weights_lbs
 
 
 def refine(vb, Y, handles, weights, tol=1e-4, max_iter=50, max_time=120.0, progress=None):
@@ -44,17 +44,12 @@ def refine(vb, Y, handles, weights, tol=1e-4, max_iter=50, max_time=120.0, progr
         every iteration (non-increasing).
     """
     t0 = time.perf_counter()
-    G = vertex_matrices(handles, vb)
-    E = float(((np.einsum("nrh,nh->nr", G, weights) - Y) ** 2).sum())
-    # one (N, 3P, H) array alive at a time: the largest arrays of the stage (TUNING.md)
-    del G
+    E = lbs_energy(handles, weights, vb, Y)
     hist = [E]
     for it in range(1, max_iter + 1):
         Xn = handles_given_coefficients(weights, vb, Y)
-        Gn = vertex_matrices(Xn, vb)
-        wn, _, _ = solve_weights(Gn, Y, w0=weights)
-        En = float(((np.einsum("nrh,nh->nr", Gn, wn) - Y) ** 2).sum())
-        del Gn
+        # the weights' QP from per-vertex Gram terms: no (N, 3P, H) array
+        wn, _, _, En = solve_weights_lbs(Xn, vb, Y, w0=weights)
         if not En <= E:  # numerical noise at convergence: keep the better point
             break
         dec = (E - En) / max(E, 1e-300)

@@ -12,7 +12,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ..bilinear import vertex_matrices
+from ..bilinear import lbs_grams, vertex_blocks, vertex_matrices
 from ..errors import ProblemError
 from ..problem import Block, Problem
 from .per_vertex import homogeneous, stacked_positions
@@ -64,6 +64,73 @@ def solve_weights(G, Y, w0=None, max_sweeps=None, tol=1e-12):
     Q = np.einsum("nrh,nrk->nhk", G, G, optimize=True)
     q = np.einsum("nrh,nr->nh", G, Y, optimize=True)
     return solve_weights_gram(Q, q, w0=w0, max_sweeps=max_sweeps, tol=tol)
+
+
+def solve_weights_lbs(X, vb, Y, w0=None, max_sweeps=None, tol=1e-12):
+    """:func:`solve_weights` for ``G_i = V_i X``, a block of vertices at a time.
+
+    The QP of each vertex needs only ``Q_i = G_i^T G_i`` and ``q_i = G_i^T
+    y_i`` (:func:`hsis_nlp.bilinear.lbs_grams`), so no (N, 3P, H) array is
+    formed and the memory is O(N H + block H^2).
+
+    Parameters
+    ----------
+    X : (12P, H) float array
+        Handle points.
+    vb : (N, 4) float array
+        Homogeneous rest positions.
+    Y : (N, 3P) float array
+    w0 : (N, H) float array, optional
+    max_sweeps, tol
+        As in :func:`solve_weights`.
+
+    Returns
+    -------
+    w : (N, H) float array
+    sweeps : int
+        The most any block took.
+    converged : (N,) bool array
+    energy : float
+        ``sum_i ||G_i w_i - y_i||^2`` from the Gram terms, ``w^T Q w - 2 q^T w + ||y||^2``.
+    """
+    N = vb.shape[0]
+    H = X.shape[1]
+    w = np.empty((N, H))
+    conv = np.zeros(N, bool)
+    sweeps, energy = 0, 0.0
+    for b in vertex_blocks(N, 8 * 4 * H * H):
+        Q, q, yy = lbs_grams(X, vb[b], Y[b])
+        wb, s, cb = solve_weights_gram(Q, q, None if w0 is None else w0[b], max_sweeps, tol)
+        w[b], conv[b], sweeps = wb, cb, max(sweeps, s)
+        energy += _gram_energy(Q, q, yy, wb)
+    return w, sweeps, conv, energy
+
+
+def lbs_energy(X, w, vb, Y):
+    """``sum_i ||V_i X w_i - y_i||^2`` from the Gram terms of :func:`solve_weights_lbs`.
+
+    Parameters
+    ----------
+    X : (12P, H) float array
+    w : (N, H) float array
+    vb : (N, 4) float array
+    Y : (N, 3P) float array
+
+    Returns
+    -------
+    float
+    """
+    H = X.shape[1]
+    energy = 0.0
+    for b in vertex_blocks(vb.shape[0], 8 * 4 * H * H):
+        Q, q, yy = lbs_grams(X, vb[b], Y[b])
+        energy += _gram_energy(Q, q, yy, w[b])
+    return energy
+
+
+def _gram_energy(Q, q, yy, w):
+    e = np.einsum("nh,nhk,nk->n", w, Q, w) - 2 * np.einsum("nh,nh->n", q, w) + yy
+    return float(np.maximum(e, 0.0).sum())
 
 
 def solve_weights_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
