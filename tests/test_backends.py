@@ -551,8 +551,6 @@ def test_every_backend_refuses_unknown_options_and_wrong_types(solver, options, 
     # and solve() refuses them before solving, with the same words
     problem = {"alternating": synthetic("closest_flat"),
                "barrier": synthetic("mves")}.get(solver, HAND_MADE["rosenbrock"]())
-    if solver == "ipopt" and options == {"max_iter": 2.5}:
-        return  # (CasADi truncates it silently: check_options is what refuses it)
     with pytest.raises(SolverError, match=pattern):
         solve(problem, solver, options)
 

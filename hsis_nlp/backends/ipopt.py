@@ -177,6 +177,10 @@ def build(problem, options=None):
             f"ipopt: linear_solver={opts.get('linear_solver')!r} is not in this build; "
             f"use one of {', '.join(_LINEAR_SOLVERS)}"
         )
+    if any(isinstance(v, float) and not v.is_integer() for v in opts.values()):
+        # CasADi truncates a fractional value of an integer option without a word:
+        # check such values against IPOPT's list (read once per process)
+        check_options(options)
     key = json.dumps(opts, sort_keys=True, default=str)
     cache = problem.solver_cache.setdefault("ipopt", {})
     seconds = problem.solver_cache.setdefault("ipopt_build_seconds", {})
