@@ -47,11 +47,18 @@ SLOW_NLOPT = ["--option", "maxeval=100000000", "--option", "ftol_rel=0", "--opti
               "xtol_rel=0", "--option", "ftol_abs=0"]
 
 
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt(argv, backend, sig=signal.SIGINT, wait=1.0, cwd=None):
     """Run hsis ``argv``, send ``sig`` ``wait`` s after ``backend`` starts; (code, stderr, delay)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
+    # a job started in the background of a non-interactive shell (as CI may start the suite)
+    # inherits SIGINT ignored, and so would hsis: give it the disposition a terminal gives
     proc = subprocess.Popen([sys.executable, "-c", DRIVER, *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=cwd,
+                            preexec_fn=_default_sigint)
     lines = queue.Queue()
     threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True).start()
     err = []
