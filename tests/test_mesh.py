@@ -746,11 +746,14 @@ def test_shared_cube_animation(shared_data):
 
 def test_shared_horse_gallop_loads_every_pose_in_file_order(shared_data):
     # (its loading time is the benchmark's to measure, not a unit test's)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         anim = load_animation(
             shared_data / "horse-gallop.obj", str(shared_data / "horse-gallop" / "*.obj")
         )
+    # the one warning is about the animation's five repeated poses (0028.obj = 0004.obj ...)
+    assert [str(w.message).split(" (")[0] for w in caught] == [
+        "poses: 5 pose file(s) repeat an earlier pose's positions exactly"]
     assert anim.poses.shape == (48, 8431, 3) and anim.faces.shape == (16843, 3)
     assert anim.pose_paths[0].name == "0001.obj" and anim.pose_paths[-1].name == "0048.obj"
     for k in (0, 47):  # each pose is its own file's positions, in the file order
