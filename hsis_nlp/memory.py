@@ -1,10 +1,12 @@
 """Peak memory of a skinning run, estimated before it starts.
 
-The largest arrays of :func:`hsis_nlp.skin` scale with the input: the
-per-vertex transformations of Stage 1 and their weighted PCA hold several
-(N, 12P) arrays at once, the input itself is held in a few forms (the poses,
-their normalised copy, the stacked (N, 3P) targets), and the MVES, weights
-and refinement need O(N H^2) (per-vertex Gram terms in vertex blocks). The
+The largest arrays of :func:`hsis_nlp.skin` scale with the input: Stage 1
+holds two (N, 12P) arrays at its peak (the ring sums and the per-vertex
+transformations; the flat's start then needs only a (12P, 12P) or (N, N)
+Gram matrix beside the transformations), the input itself is held in a few
+forms (the poses, their normalised copy, the stacked (N, 3P) targets and
+Stage 1's temporaries of that size), and the MVES, weights and refinement
+need O(N H^2) (per-vertex Gram terms in vertex blocks). The
 coefficients below were measured (see TUNING.md); the estimate is for a
 warning before a run that would not fit, not a bound.
 """
@@ -13,10 +15,10 @@ from pathlib import Path
 
 #: resident memory of the imports (casadi, pymeshlab, scipy) and interpreter
 BASE_MIB = 140.0
-#: (N, 12P) float arrays alive at the peak of Stage 1 and its PCA
-PER_VERTEX_ARRAYS = 6.0
-#: (P, N, 3) float copies of the input held by the pipeline
-INPUT_COPIES = 4.0
+#: (N, 12P) float arrays alive at the peak of Stage 1 (see TUNING.md)
+PER_VERTEX_ARRAYS = 2.0
+#: (P, N, 3) float copies of the input alive at that peak (see TUNING.md)
+INPUT_COPIES = 5.0
 #: (N, H, H) float arrays (MVES and weight Gram terms, flat kernels)
 GRAM_ARRAYS = 3.0
 

@@ -272,9 +272,13 @@ def test_cli_refuses_a_misspelt_flat_option(tmp_path, small, capsys):
 def test_a_run_that_would_not_fit_in_memory_is_warned_before_any_work(monkeypatch):
     from hsis_nlp import memory, pipeline
 
-    # the estimate grows with the input and the handles
-    small = memory.estimate_peak_mib(1000, 10, 10)
-    assert memory.estimate_peak_mib(10000, 400, 20) > 10 * small > memory.BASE_MIB * 10
+    # the estimate grows with the input and the handles, about linearly in N and P
+    est = memory.estimate_peak_mib
+    assert est(10000, 400, 20) > est(10000, 400, 10) > est(10000, 100, 10) > memory.BASE_MIB
+    assert est(20000, 100, 10) - memory.BASE_MIB == pytest.approx(
+        2 * (est(10000, 100, 10) - memory.BASE_MIB))
+    assert 3.5 < (est(10000, 400, 10) - memory.BASE_MIB) / (est(10000, 100, 10)
+                                                            - memory.BASE_MIB) < 4
     assert memory.memory_warning(1000, 10, 10, available=1e9) is None
     msg = memory.memory_warning(40000, 400, 30, available=100.0)
     assert "MiB" in msg and "N=40000" in msg and "fewer poses" in msg

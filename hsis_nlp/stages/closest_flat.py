@@ -21,16 +21,21 @@ import scipy.linalg
 
 from ..bilinear import flat_coordinates, orthonormal_gauge, reconstruct
 from ..errors import ProblemError
+from ..principal_directions import principal_directions
 from ..problem import BilinearLSQ, Block, Problem
 from .per_vertex import homogeneous, stacked_positions
 
 
-def pca_flat(x, n_handles, weights=None):
+def pca_flat(x, n_handles, weights=None, method="auto", block_bytes=None):
     r"""Initial flat from (weighted) PCA of the Stage-1 transformations.
 
     .. math:: p = \frac{\sum_i \omega_i x_i}{\sum_i \omega_i}, \qquad
               B = \text{leading } H-1 \text{ right singular vectors of }
               [\sqrt{\omega_i} (x_i - p)]_i
+
+    computed by :func:`hsis_nlp.principal_directions.principal_directions`
+    from the (12P, 12P) or (N, N) Gram matrix accumulated a block at a time
+    (no centred copy of ``x``, no full SVD).
 
     Parameters
     ----------
@@ -40,16 +45,19 @@ def pca_flat(x, n_handles, weights=None):
         H; the flat has dimension H-1.
     weights : (N,) float array, optional
         Per-vertex confidence (e.g. the inverse ring residual); default equal.
+    method : {"auto", "covariance", "gram", "svd"}
+        See :func:`~hsis_nlp.principal_directions.principal_directions`.
+    block_bytes : int, optional
+        Bytes of the centred block formed at a time.
 
     Returns
     -------
     (12P, H) float array
         ``[p, B]``.
     """
-    w = np.ones(x.shape[0]) if weights is None else np.asarray(weights, dtype=float)
-    mean = (x * w[:, None]).sum(axis=0) / w.sum()
-    _, _, vt = np.linalg.svd((x - mean) * np.sqrt(w)[:, None], full_matrices=False)
-    return np.column_stack([mean, vt[: n_handles - 1].T])
+    mean, B = principal_directions(x, int(n_handles) - 1, weights=weights, method=method,
+                                   block_bytes=block_bytes)
+    return np.column_stack([mean, B])
 
 
 #: floor of the ring residual in the PCA confidence, relative to the median residual:
@@ -57,7 +65,7 @@ def pca_flat(x, n_handles, weights=None):
 CONFIDENCE_FLOOR = 1e-3
 
 
-def initial_flat(per_vertex, n_handles):
+def initial_flat(per_vertex, n_handles, method="auto"):
     r"""The start of the closest flat: PCA weighted by how well each ring was fitted.
 
     .. math:: \omega_i = \frac{1}{r_i + 10^{-3}\,\mathrm{median}(r) + 10^{-15}}
@@ -72,6 +80,8 @@ def initial_flat(per_vertex, n_handles):
         Stage 1's result (``x`` (N, 12P), ``residual`` (N,)).
     n_handles : int
         H.
+    method : str
+        :func:`pca_flat`'s method.
 
     Returns
     -------
@@ -80,7 +90,7 @@ def initial_flat(per_vertex, n_handles):
     """
     r = per_vertex.residual
     conf = 1.0 / (r + CONFIDENCE_FLOOR * float(np.median(r)) + 1e-15)
-    return pca_flat(per_vertex.x, int(n_handles), weights=conf)
+    return pca_flat(per_vertex.x, int(n_handles), weights=conf, method=method)
 
 
 class FlatChart:

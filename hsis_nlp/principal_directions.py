@@ -1,0 +1,172 @@
+"""Weighted mean and leading principal directions of many rows, a block at a time.
+
+The weighted PCA of the per-vertex transformations (the start of the closest
+flat) needs the weighted mean ``p`` and the ``k`` leading right singular
+vectors of the weighted, centred rows
+
+.. math:: X_c = \\Omega^{1/2} (X - \\mathbf 1 p^T), \\qquad
+          p = \\frac{\\sum_i \\omega_i x_i}{\\sum_i \\omega_i},
+
+not the whole singular value decomposition of the (N, D) array. They are the
+leading eigenvectors of the smaller of the two Gram matrices:
+
+* ``covariance`` (N >= D): :math:`C = X_c^T X_c = \\sum_b X_{c,b}^T X_{c,b}`,
+  (D, D), accumulated over blocks of rows (``dsyrk``, upper triangle);
+* ``gram`` (N < D): :math:`K = X_c X_c^T = \\sum_c X_c[:, c] X_c[:, c]^T`,
+  (N, N), over blocks of columns; then :math:`b_j = X_c^T u_j / \\sqrt{\\lambda_j}`;
+
+then only the ``k`` largest eigenpairs (Lanczos, or LAPACK's ``syevr`` for a
+small matrix). No centred copy
+of ``X`` is formed: each block is centred and weighted when it is used.
+``svd`` is the reference (the full thin SVD of the centred copy).
+
+Each direction's sign is fixed (its entry of largest magnitude positive), so
+that every method returns the same basis when the leading singular values are
+distinct.
+"""
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse.linalg
+from scipy.linalg.blas import dsymv, dsyrk
+
+from .errors import HsisError
+
+#: methods of :func:`principal_directions`
+METHODS = ("auto", "covariance", "gram", "svd")
+
+#: Lanczos instead of a dense eigensolver for a Gram matrix of at least this size
+#: and at most 1/LANCZOS_MIN_RATIO of its eigenpairs wanted (see TUNING.md)
+LANCZOS_MIN_SIZE = 1000
+LANCZOS_MIN_RATIO = 4
+
+#: bytes of the centred block (rows or columns of X) formed at a time
+BLOCK_BYTES = 32 * 2 ** 20
+
+
+def _blocks(n, per_item_bytes, block_bytes):
+    step = max(1, int((block_bytes or BLOCK_BYTES) // max(int(per_item_bytes), 1)))
+    return [slice(a, min(a + step, n)) for a in range(0, n, step)]
+
+
+def _fixed_signs(V):
+    """Flip each column of V (D, k) so that its entry of largest magnitude is positive."""
+    if V.size == 0:
+        return V
+    idx = np.argmax(np.abs(V), axis=0)
+    s = np.sign(V[idx, np.arange(V.shape[1])])
+    s[s == 0] = 1.0
+    return V * s
+
+
+def _top_eigenvectors(S, k):
+    """The k largest eigenpairs of the symmetric S (upper triangle read), largest first.
+
+    Lanczos (ARPACK, to machine precision, a fixed start vector) with products
+    by ``dsymv`` when S is large and k small next to it; LAPACK's ``syevr`` for
+    the k wanted pairs otherwise, or when Lanczos does not converge.
+    """
+    n = S.shape[0]
+    if n >= LANCZOS_MIN_SIZE and k <= n // LANCZOS_MIN_RATIO:
+        op = scipy.sparse.linalg.LinearOperator(
+            (n, n), matvec=lambda v: dsymv(1.0, S, np.asarray(v, dtype=float).ravel(), lower=0),
+            dtype=float)
+        try:
+            lam, U = scipy.sparse.linalg.eigsh(op, k=k, which="LA", v0=np.ones(n), tol=0.0)
+        except scipy.sparse.linalg.ArpackError:
+            pass
+        else:
+            order = np.argsort(lam)[::-1]
+            return lam[order], U[:, order]
+    # S is symmetric: S.T is the same matrix, Fortran-ordered when S is C-ordered
+    lam, U = scipy.linalg.eigh(S, lower=False, subset_by_index=[n - k, n - 1],
+                               driver="evr", overwrite_a=True, check_finite=False)
+    return lam[::-1], U[:, ::-1]
+
+
+def choose_method(n_rows, n_cols):
+    """``"covariance"`` when ``n_rows >= n_cols``, else ``"gram"`` (the smaller eigenproblem)."""
+    return "covariance" if int(n_rows) >= int(n_cols) else "gram"
+
+
+def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
+    """Weighted mean and ``k`` leading principal directions of the rows of ``x``.
+
+    Parameters
+    ----------
+    x : (N, D) float array
+        Rows (e.g. per-vertex transformations, D = 12P). Not modified, not copied.
+    k : int
+        Number of directions, ``0 <= k <= min(N - 1, D)``.
+    weights : (N,) float array, optional
+        Non-negative row weights :math:`\\omega_i` (not all zero); default equal.
+    method : {"auto", "covariance", "gram", "svd"}
+        ``auto`` is :func:`choose_method`; ``svd`` holds the centred (N, D)
+        copy and its SVD (the reference, for tests).
+    block_bytes : int, optional
+        Size of the centred block formed at a time (default :data:`BLOCK_BYTES`).
+        The result does not depend on it beyond rounding.
+
+    Returns
+    -------
+    mean : (D,) float array
+        :math:`p`.
+    directions : (D, k) float array
+        Orthonormal columns, the leading right singular vectors of :math:`X_c`
+        in decreasing order of singular value.
+    """
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2:
+        raise HsisError(f"principal directions: x must be a 2-D array, got shape {x.shape}")
+    N, D = x.shape
+    k = int(k)
+    if not 0 <= k <= min(N - 1, D):
+        raise HsisError(f"principal directions: k must lie in [0, min(N-1, D)] = "
+                        f"[0, {min(N - 1, D)}], got {k}")
+    if method not in METHODS:
+        raise HsisError(f"principal directions: method must be one of {', '.join(METHODS)}, "
+                        f"got {method!r}")
+    w = np.ones(N) if weights is None else np.asarray(weights, dtype=float).reshape(-1)
+    if w.shape != (N,) or not np.all(np.isfinite(w)) or (w < 0).any() or w.sum() <= 0:
+        raise HsisError(f"principal directions: weights must be {N} finite non-negative "
+                        "values, not all zero")
+    mean = (w @ x) / w.sum()
+    sw = np.sqrt(w)
+    if k == 0:
+        return mean, np.zeros((D, 0))
+    if method == "auto":
+        method = choose_method(N, D)
+    if method == "svd":
+        _, _, vt = np.linalg.svd((x - mean) * sw[:, None], full_matrices=False)
+        return mean, _fixed_signs(vt[:k].T)
+    if method == "gram":
+        V = _gram_directions(x, mean, sw, k, block_bytes)
+        if V is not None:
+            return mean, _fixed_signs(V)
+        # fewer than k positive eigenvalues: the covariance route gives the same
+        # leading directions and an orthonormal completion
+    C = np.zeros((D, D), order="F")
+    for b in _blocks(N, 8 * D, block_bytes):
+        Xb = (x[b] - mean) * sw[b, None]  # (n, D), C-ordered: Xb.T is (D, n) F-ordered
+        C = dsyrk(1.0, Xb.T, beta=1.0, c=C, trans=0, lower=0, overwrite_c=1)
+    _, V = _top_eigenvectors(C, k)
+    return mean, _fixed_signs(V)
+
+
+def _gram_directions(x, mean, sw, k, block_bytes):
+    """Leading directions via the (N, N) Gram matrix; None if it has < k positive eigenvalues."""
+    N, D = x.shape
+    K = np.zeros((N, N), order="F")
+    cols = _blocks(D, 8 * N, block_bytes)
+    for c in cols:
+        Xc = (x[:, c] - mean[c]) * sw[:, None]  # (N, m) C-ordered: Xc.T is (m, N) F-ordered
+        K = dsyrk(1.0, Xc.T, beta=1.0, c=K, trans=1, lower=0, overwrite_c=1)
+    lam, U = _top_eigenvectors(K, k)
+    if not lam[-1] > 1e3 * np.finfo(float).eps * max(lam[0], 1e-300) * N:
+        return None
+    V = np.empty((D, k))
+    for c in cols:
+        Xc = (x[:, c] - mean[c]) * sw[:, None]
+        V[c] = Xc.T @ U
+    V /= np.sqrt(lam)
+    return V

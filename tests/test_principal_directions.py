@@ -1,0 +1,118 @@
+"""The flat's start by blocked Gram matrices equals the old SVD start."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from hsis_nlp import principal_directions as pdir
+from hsis_nlp.errors import HsisError
+from hsis_nlp.mesh import one_ring
+from hsis_nlp.normalised import normalise_animation
+from hsis_nlp.stages.closest_flat import initial_flat, pca_flat
+from hsis_nlp.stages.per_vertex import per_vertex_transforms
+from hsis_nlp.synthetic import make_animation
+
+
+@pytest.fixture(scope="module")
+def stage1():
+    anim = make_animation(n_handles=6, n_poses=12, resolution=12, noise=1e-3, seed=3)
+    rest_n, poses_n = normalise_animation(anim.rest, anim.poses)
+    return per_vertex_transforms(rest_n, poses_n, one_ring(anim.faces, len(anim.rest)),
+                                 faces=anim.faces)
+
+
+def _old_start(x, H, w):
+    """The SVD start as it was: the full thin SVD of the weighted, centred copy."""
+    mean = (x * w[:, None]).sum(axis=0) / w.sum()
+    _, _, vt = np.linalg.svd((x - mean) * np.sqrt(w)[:, None], full_matrices=False)
+    return mean, vt[: H - 1].T
+
+
+def _weights(pv):
+    from hsis_nlp.stages.closest_flat import CONFIDENCE_FLOOR
+
+    r = pv.residual
+    return 1.0 / (r + CONFIDENCE_FLOOR * float(np.median(r)) + 1e-15)
+
+
+@pytest.mark.parametrize("method", ["auto", "covariance", "gram"])
+def test_the_start_is_the_old_svd_start(stage1, method):
+    x, H = stage1.x, 6
+    before = x.copy()
+    w = _weights(stage1)
+    mean0, B0 = _old_start(x, H, w)
+    W = initial_flat(stage1, H, method=method)
+    assert np.array_equal(x, before)  # not modified
+    assert W.shape == (x.shape[1], H)
+    assert np.abs(W[:, 0] - mean0).max() <= 1e-12 * np.abs(mean0).max()
+    assert np.max(scipy.linalg.subspace_angles(W[:, 1:], B0)) < 1e-8
+    # the same basis up to each column's sign
+    assert np.abs(np.abs(W[:, 1:].T @ B0) - np.eye(H - 1)).max() < 1e-8
+    assert np.abs(W[:, 1:].T @ W[:, 1:] - np.eye(H - 1)).max() < 1e-12
+
+
+def test_both_gram_matrices_and_the_svd_give_one_basis(stage1):
+    x, w = stage1.x, _weights(stage1)
+    N, D = x.shape
+    assert pdir.choose_method(N, D) == ("covariance" if N >= D else "gram")
+    res = {m: pdir.principal_directions(x, 7, w, method=m) for m in ("svd", "covariance", "gram")}
+    for m in ("covariance", "gram"):
+        assert np.abs(res[m][1] - res["svd"][1]).max() < 1e-8, m  # signs fixed alike
+
+
+@pytest.mark.parametrize("method", ["covariance", "gram"])
+def test_the_block_size_does_not_change_the_result(stage1, method):
+    x, w = stage1.x, _weights(stage1)
+    _, B = pdir.principal_directions(x, 5, w, method=method)
+    # blocks of about one row (covariance) or one column (Gram)
+    _, B1 = pdir.principal_directions(x, 5, w, method=method, block_bytes=8 * max(x.shape))
+    _, B7 = pdir.principal_directions(x, 5, w, method=method, block_bytes=7 * 8 * max(x.shape))
+    assert np.abs(B1 - B).max() < 1e-10
+    assert np.abs(B7 - B).max() < 1e-10
+
+
+@pytest.mark.parametrize("shape", [(300, 60), (40, 300)])
+def test_lanczos_and_the_dense_eigensolver_agree(monkeypatch, shape):
+    rng = np.random.default_rng(1)
+    N, D = shape
+    # a slowly decaying spectrum with a small gap after the 8th direction
+    s = np.concatenate([np.linspace(10, 5, 8), [4.95], np.geomspace(4, 1e-3, min(N, D) - 9)])
+    U = np.linalg.qr(rng.standard_normal((N, len(s))))[0]
+    V = np.linalg.qr(rng.standard_normal((D, len(s))))[0]
+    x = (U * s) @ V.T + 3.0
+    w = rng.uniform(0.5, 2.0, N)
+    monkeypatch.setattr(pdir, "LANCZOS_MIN_SIZE", 10 ** 9)
+    _, dense = pdir.principal_directions(x, 8, w)
+    monkeypatch.setattr(pdir, "LANCZOS_MIN_SIZE", 10)
+    _, lanczos = pdir.principal_directions(x, 8, w)
+    _, ref = pdir.principal_directions(x, 8, w, method="svd")
+    assert np.abs(dense - ref).max() < 1e-8
+    assert np.abs(lanczos - ref).max() < 1e-8
+
+
+def test_rank_deficient_rows_still_give_orthonormal_directions():
+    rng = np.random.default_rng(2)
+    x = rng.standard_normal((20, 2)) @ rng.standard_normal((2, 50)) + 1.0  # centred rank 2
+    mean, B = pdir.principal_directions(x, 4, method="gram")  # Gram falls back
+    assert np.abs(B.T @ B - np.eye(4)).max() < 1e-10
+    _, ref = pdir.principal_directions(x, 2, method="svd")
+    assert np.max(scipy.linalg.subspace_angles(B[:, :2], ref)) < 1e-8
+
+
+def test_pca_flat_is_mean_and_directions(stage1):
+    W = pca_flat(stage1.x, 4)
+    mean, B = _old_start(stage1.x, 4, np.ones(len(stage1.x)))
+    assert np.allclose(W[:, 0], mean, rtol=0, atol=1e-13)
+    assert np.max(scipy.linalg.subspace_angles(W[:, 1:], B)) < 1e-8
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"k": 30}, "k must lie in [0, min(N-1, D)] = [0, 9], got 30"),
+    ({"k": 2, "weights": -np.ones(10)}, "weights must be 10 finite non-negative"),
+    ({"k": 2, "weights": np.ones(3)}, "weights must be 10"),
+    ({"k": 2, "method": "qr"}, "method must be one of auto, covariance, gram, svd, got 'qr'"),
+])
+def test_bad_arguments_are_refused_by_name(kwargs, words):
+    with pytest.raises(HsisError) as e:
+        pdir.principal_directions(np.ones((10, 12)), **kwargs)
+    assert words in str(e.value)
