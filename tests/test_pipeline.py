@@ -9,6 +9,7 @@ from scipy.optimize import linear_sum_assignment
 from hsis_nlp import HsisError, load_rig, skin
 from hsis_nlp.cli import main
 from hsis_nlp.metrics import e_rms
+from hsis_nlp.normalised import normalise_animation
 from hsis_nlp.synthetic import make_animation, write_animation
 
 
@@ -48,9 +49,14 @@ def test_report_contents(small, skinned):
     assert all(t > 0 for t in seconds) and sum(seconds) <= report["seconds"]
     assert report["flat_lower_bound_e_rms"] == report["stages"]["closest_flat"]["e_rms"]
     # the report's numbers are the rig's: the refined energy is the final E_RMS's (E_RMS
-    # centres each pose, which can only lower it)
-    rms = 1000 * np.sqrt(report["stages"]["refine"]["energy"] / small.poses.size)
-    assert 0.99 * rms <= report["e_rms"] <= rms * (1 + 1e-9)
+    # centres each pose, which can only lower it), up to the round-off of an energy from Gram
+    # terms, sum_i w^T Q_i w - 2 q_i^T w + ||y_i||^2: a few eps * sum ||y_i||^2 (normalised)
+    E = report["stages"]["refine"]["energy"]
+    slack = 16 * np.finfo(float).eps * float((normalise_animation(small.rest, small.poses)[1]
+                                              ** 2).sum())
+    rms_lo, rms_hi = (1000 * np.sqrt(max(e, 0.0) / small.poses.size) for e in (E - slack,
+                                                                               E + slack))
+    assert 0.99 * rms_lo <= report["e_rms"] <= rms_hi * (1 + 1e-9)
     assert report["stages"]["mves"]["status"] in ("success", "acceptable")
     assert "casadi" in report["versions"]
     json.dumps(report)  # JSON-ready
