@@ -496,6 +496,8 @@ def refine_stage(values, options, log):
                                          f"E_RMS {inp.e_rms(E):.4f} (stops when an iteration "
                                          f"gains < {options.refine_tol:g})"),
     )
+    if len(hist) == 1:  # the first iteration did not lower E (an exact fit, to round-off)
+        log.say("refine", f"E_RMS {inp.e_rms(hist[0]):.4f}: no iteration lowered it")
     return LbsFit(X, w), {"iterations": len(hist) - 1, "initial_energy": hist[0],
                           "energy": hist[-1]}
 
