@@ -93,3 +93,41 @@ def test_nlp_refuses_wrong_shapes(rigid_anim):
         rigid_handles_problem(a.rest, a.poses, W, np.zeros((5, 3)))
     with pytest.raises(ProblemError, match="weights must be"):
         rigid_handles_problem(a.rest, a.poses, W[:5], np.zeros((24, 3)))
+
+
+def _direct_error(vb, Y, W, X):
+    G = vb @ X.reshape(-1, 4, X.shape[1]).transpose(1, 0, 2).reshape(4, -1)
+    rec = np.einsum("nrh,nh->nr", G.reshape(len(vb), -1, X.shape[1]), W)
+    return float(((rec - Y) ** 2).sum())
+
+
+def test_moment_form_equals_a_pass_over_the_vertices(rigid_anim):
+    """Each handle step is the weighted Procrustes optimum given the others (written out
+    per vertex here), and the returned energy is the reconstruction's."""
+    a = rigid_anim
+    vb, Y = homogeneous(a.rest), stacked_positions(a.poses)
+    rng = np.random.default_rng(5)
+    W = a.rig.weights * rng.uniform(0.5, 1.5, a.rig.weights.shape)
+    W /= W.sum(axis=1, keepdims=True)
+    N, H = W.shape
+    P = Y.shape[1] // 3
+    X0 = region_rigid_fit(vb, Y, np.argmax(W, axis=1), H)
+    X, E = rigid_handles(vb, Y, W, X0, sweeps=2)
+    assert E == pytest.approx(_direct_error(vb, Y, W, X), rel=1e-9)
+    ref = X0.copy()
+    for _ in range(2):
+        for h in range(H):
+            others = [k for k in range(H) if k != h]
+            T = ref.T.reshape(H, P, 3, 4)
+            rec = np.einsum("kprc,nc,nk->npr", T[others], vb, W[:, others]).reshape(N, -1)
+            r = (Y - rec).reshape(N, P, 3)
+            w = W[:, h]
+            for p in range(P):
+                vc = (w ** 2) @ vb[:, :3] / (w ** 2).sum()
+                dc = w @ r[:, p] / (w ** 2).sum()
+                C = np.einsum("n,nc,nd->cd", w, vb[:, :3] - vc, r[:, p] - w[:, None] * dc)
+                Rp = nearest_rotations(C)
+                T[h, p, :, :3] = Rp
+                T[h, p, :, 3] = dc - Rp @ vc
+            ref = T.reshape(H, -1).T.copy()
+    np.testing.assert_allclose(X, ref, atol=1e-10)

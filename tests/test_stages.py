@@ -312,3 +312,49 @@ def test_per_vertex_transforms_by_blocks_are_the_same_arithmetic(monkeypatch):
     blocks = per_vertex_transforms(anim.rest, anim.poses, adj, faces=anim.faces)
     np.testing.assert_array_equal(blocks.x, whole.x)
     np.testing.assert_array_equal(blocks.residual, whole.residual)
+
+
+def test_batched_cholesky_solve_matches_lapack():
+    from hsis_nlp.stages.weights import _batched_cholesky_solve
+
+    rng = np.random.default_rng(3)
+    for k in (1, 2, 5, 11):
+        A = rng.standard_normal((50, k, k))
+        A = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(k)
+        B = rng.standard_normal((50, k, 3))
+        ref = np.linalg.solve(A, B)
+        got = _batched_cholesky_solve(np.moveaxis(A, 0, -1).copy(), np.moveaxis(B, 0, -1).copy())
+        np.testing.assert_allclose(np.moveaxis(got, -1, 0), ref, rtol=1e-9, atol=1e-9)
+
+
+def test_weight_qp_is_the_best_of_every_face_on_small_supports():
+    """The active-set solution equals brute force over all faces of the simplex (k <= 4)."""
+    import itertools
+
+    from hsis_nlp.stages.weights import solve_weights_gram
+
+    rng = np.random.default_rng(4)
+    N, k = 300, 4
+    G = rng.standard_normal((N, 6, k))
+    y = rng.standard_normal((N, 6)) * 2.0
+    Q = np.einsum("nrh,nrk->nhk", G, G)
+    q = np.einsum("nrh,nr->nh", G, y)
+    w, _, done = solve_weights_gram(Q, q)
+    assert done.all()
+    assert (w >= 0).all() and np.allclose(w.sum(axis=1), 1.0)
+    best = np.full(N, np.inf)
+    for r in range(1, k + 1):
+        for F in itertools.combinations(range(k), r):
+            F = list(F)
+            QF = Q[:, F][:, :, F]
+            # KKT of the face: [[2 Q_F, 1], [1^T, 0]] [w; nu] = [2 q_F; 1]
+            Kkt = np.zeros((N, r + 1, r + 1))
+            Kkt[:, :r, :r] = 2 * QF
+            Kkt[:, :r, r] = Kkt[:, r, :r] = 1.0
+            rhs = np.concatenate([2 * q[:, F], np.ones((N, 1))], axis=1)
+            sol = np.linalg.solve(Kkt, rhs[..., None])[..., 0][:, :r]
+            feas = (sol >= -1e-12).all(axis=1)
+            val = np.einsum("nh,nhk,nk->n", sol, QF, sol) - 2 * np.einsum("nh,nh->n", q[:, F], sol)
+            best = np.where(feas, np.minimum(best, val), best)
+    got = np.einsum("nh,nhk,nk->n", w, Q, w) - 2 * np.einsum("nh,nh->n", q, w)
+    np.testing.assert_allclose(got, best, rtol=1e-9, atol=1e-9)

@@ -11,7 +11,11 @@ one handle at a time, with the residual of the others fixed,
 ``sum_i || w_ih (R v_i + t) - r_i ||^2`` is a weighted orthogonal
 Procrustes problem (weights ``w_ih^2``, targets ``r_i / w_ih``) solved
 exactly by the SVD of a 3x3 cross-covariance, for all poses at once. Each
-handle step is an exact minimisation, so ``E`` never increases.
+handle step is an exact minimisation, so ``E`` never increases. The
+cross-covariances need only the weighted moments of the vertices (the ALS
+normal matrix ``S`` and right-hand sides ``A`` of :func:`_weighted_moments`),
+formed once per call: a pass over the handles then costs O(H^2 P), not a
+pass over the vertices, so several passes per call are cheap.
 
 :func:`rigid_handles_problem` writes the joint problem (all handles, all
 poses) as a CasADi NLP with ``R R^T = I`` as equality constraints (and
@@ -21,6 +25,7 @@ poses) as a CasADi NLP with ``R R^T = I`` as equality constraints (and
 import casadi as ca
 import numpy as np
 
+from ..bilinear import reconstruct
 from ..errors import ProblemError
 from ..problem import Block, Problem
 from .per_vertex import homogeneous, stacked_positions
@@ -85,40 +90,61 @@ def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None):
     P = R3 // 3
     H = weights.shape[1]
     X = np.array(handles, dtype=float, copy=True)
-    W = np.asarray(weights, float)
-    v = vb[:, :3]
-    # current reconstruction, updated as each handle changes
-    rec = np.zeros((N, R3))
-    members = []
-    for h in range(H):
-        idx = np.nonzero(W[:, h] > 0)[0]
-        members.append(idx)
-        if idx.size:
-            rec[idx] += W[idx, h, None] * _handle_contribution(X[:, h], vb[idx], P)
+    G3 = X.reshape(R3, 4, H)  # a view: G3[r, c, h] = X[4r + c, h]
+    S4, A3 = _weighted_moments(vb, Y, weights)
     for _ in range(int(sweeps)):
         for h in (range(H) if order is None else order):
-            idx = members[h]
-            if idx.size == 0:
+            sa = S4[3, h, 3, h]  # sum_i w_ih^2
+            if not sa > 0:
                 continue
-            w = W[idx, h]
-            old = _handle_contribution(X[:, h], vb[idx], P)
-            # residual of the others: r = y - (rec - w T_h v)
-            r = Y[idx] - rec[idx] + w[:, None] * old  # (n, 3P)
-            a = w * w
-            sa = a.sum()
-            vc = (a @ v[idx]) / sa  # (3,)
-            dc = (w @ r) / sa  # (3P,) = sum a (r/w) / sum a
-            # C_p = sum_i w_i (v_i - vc)(r_ip - w_i dc_p)^T
-            rt = (r - w[:, None] * dc[None]).reshape(-1, P, 3)
-            C = np.einsum("n,nc,npd->pcd", w, v[idx] - vc, rt)
+            # U = sum_i w_ih vbar_i r_i^T, r_i = y_i - sum_{k != h} w_ik T_k vbar_i
+            U = A3[:, h] - np.einsum("cdk,rdk->cr", S4[:, h], G3) \
+                + S4[:, h, :, h] @ G3[:, :, h].T  # (4, 3P)
+            vc = S4[:3, h, 3, h] / sa
+            dc = U[3] / sa
+            # C_p = sum_i w_ih (v_i - vc) r_ip^T (as sum_i w_ih^2 (v_i - vc) = 0)
+            C = (U[:3] - vc[:, None] * U[3][None]).reshape(3, P, 3).transpose(1, 0, 2)
             Rp = nearest_rotations(C)  # (P, 3, 3)
             tp = dc.reshape(P, 3) - Rp @ vc
-            T = np.concatenate([Rp, tp[:, :, None]], axis=2)  # (P, 3, 4)
-            X[:, h] = T.reshape(-1)
-            new = _handle_contribution(X[:, h], vb[idx], P)
-            rec[idx] += w[:, None] * (new - old)
-    E = float(((rec - Y) ** 2).sum())
+            G3[:, :3, h] = Rp.reshape(R3, 3)
+            G3[:, 3, h] = tp.reshape(R3)
+    # the energy from the vertices (the moment form tr(G S G^T) - 2 tr(G A) + sum ||y||^2
+    # cancels to round-off near a fit)
+    E = float(((reconstruct(X, np.asarray(weights, float), vb) - Y) ** 2).sum())
     return X, E
+
+
+def _weighted_moments(vb, Y, weights):
+    r"""The moments of the rigid handle updates: the ALS normal matrix and right-hand sides.
+
+    With ``K_i = vbar_i \otimes w_i`` (4H,), index ``c H + h``:
+
+    .. math:: S = \sum_i K_i K_i^T, \quad A = \sum_i K_i y_i^T, \quad
+              E(X) = \mathrm{tr}(G S G^T) - 2\,\mathrm{tr}(G A) + \sum_i \|y_i\|^2,
+
+    ``G`` (3P, 4H) being ``X`` reshaped. Every handle update of
+    :func:`rigid_handles` needs only these: O(H^2 P) per handle instead of a
+    pass over the vertices.
+
+    Parameters
+    ----------
+    vb : (N, 4) float array
+    Y : (N, 3P) float array
+    weights : (N, H) float array
+
+    Returns
+    -------
+    S4 : (4, H, 4, H) float array
+        ``S[(c, h), (d, k)] = sum_i w_ih w_ik vbar_ic vbar_id``.
+    A3 : (4, H, 3P) float array
+        ``A[(c, h), r] = sum_i w_ih vbar_ic y_ir``.
+    """
+    W = np.asarray(weights, float)
+    N, H = W.shape
+    KT = (np.ascontiguousarray(vb.T)[:, None, :] * np.ascontiguousarray(W.T)[None]).reshape(4 * H, N)
+    S4 = (KT @ KT.T).reshape(4, H, 4, H)
+    A3 = (KT @ Y).reshape(4, H, -1)
+    return S4, A3
 
 
 def region_rigid_fit(vb, Y, labels, n_handles):

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..bilinear import handles_given_coefficients
 from ..errors import HsisError
-from .rigid_handles import region_rigid_fit, rigid_handles
+from .rigid_handles import nearest_rotations, region_rigid_fit, rigid_handles
 from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
 
 #: support re-choice (swaps) every this many iterations: as good as every iteration, at a
@@ -33,6 +33,11 @@ from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
 SWAP_EVERY = 3
 #: smallest vertex subset of a warm-up
 MIN_WARMUP_VERTICES = 500
+#: Procrustes passes over the rigid handles per iteration (each pass costs O(H^2 P), after
+#: one product over the vertices: see TUNING.md)
+RIGID_SWEEPS = 3
+#: extrapolation step along an iteration's handle change: start, growth on success, largest
+ALPHA_START, ALPHA_GROW, ALPHA_MAX = 2.0, 1.5, 8.0
 
 
 class ShippableRig(NamedTuple):
@@ -126,24 +131,54 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
     return ShippableRig(X, sw.weights, sw.support, hist)
 
 
+def _extrapolated(X, Xn, alpha, rigid):
+    """``X + alpha (Xn - X)``; for rigid handles each 3x3 part back on the rotations."""
+    Xe = X + alpha * (Xn - X)
+    if not rigid:
+        return Xe
+    R3, H = Xe.shape[0] // 4, Xe.shape[1]
+    T = Xe.reshape(R3 // 3, 3, 4, H).transpose(0, 3, 1, 2)  # (P, H, 3, 4)
+    # the rotation nearest to M maximises tr(R M^T): nearest_rotations of C = M^T
+    T[..., :3] = nearest_rotations(np.swapaxes(T[..., :3], -1, -2))
+    return np.ascontiguousarray(T.transpose(0, 2, 3, 1)).reshape(-1, H)
+
+
 def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress, should_stop):
-    """The alternation of :func:`shippable_rig` from handles ``X``: (X, SparseWeights, history)."""
+    """The alternation of :func:`shippable_rig` from handles ``X``: (X, SparseWeights, history).
+
+    Each iteration: the handles for the current weights (rigid: ``RIGID_SWEEPS``
+    Procrustes passes), then the weights (every ``swap_every``-th iteration
+    the supports re-chosen: greedy anew and one swap, each vertex keeping the
+    best of those and its current support), then an extrapolated point
+    ``X + alpha (X_new - X)`` with its weights on the new supports, kept when
+    it is lower (``alpha`` grows on success, falls back on failure, as the
+    alternating flat back-end's).
+    """
     t0 = time.perf_counter()
     sw = sparse_weights(*handle_gram(X, vb, Y), K, swaps=1)
     E = float(sw.energy.sum())
     hist = [E]
+    alpha = ALPHA_START
     for it in range(1, int(max_iter) + 1):
         if should_stop is not None and should_stop():
             break
         if rigid:
-            Xn, _ = rigid_handles(vb, Y, sw.weights, X, sweeps=1)
+            Xn, _ = rigid_handles(vb, Y, sw.weights, X, sweeps=RIGID_SWEEPS)
         else:
             Xn = handles_given_coefficients(sw.weights, vb, Y)
         if (it - 1) % swap_every == 0:
-            swn = sparse_weights(*handle_gram(Xn, vb, Y), K, current=sw, greedy=False, swaps=1)
+            swn = sparse_weights(*handle_gram(Xn, vb, Y), K, current=sw, greedy=True, swaps=1)
         else:
             swn = solve_fixed_support(Xn, vb, Y, sw)
         En = float(swn.energy.sum())
+        Xe = _extrapolated(X, Xn, alpha, rigid)
+        swe = solve_fixed_support(Xe, vb, Y, swn)
+        Ee = float(swe.energy.sum())
+        if Ee < En:
+            Xn, swn, En = Xe, swe, Ee
+            alpha = min(alpha * ALPHA_GROW, ALPHA_MAX)
+        else:
+            alpha = ALPHA_START
         if not En <= E:  # rounding at convergence: keep the better point
             break
         dec = (E - En) / max(E, 1e-300)

@@ -133,10 +133,58 @@ def _gram_energy(Q, q, yy, w):
     return float(np.maximum(e, 0.0).sum())
 
 
+def _batched_cholesky_solve(A, B):
+    """Solve ``A_n X_n = B_n`` for SPD ``A_n`` laid out batch-last, by Cholesky.
+
+    One vector operation over the batch per matrix entry, no per-matrix
+    call: for the small systems of the weight QPs (k <= ~30) this is
+    several times faster than stacked LAPACK calls.
+
+    Parameters
+    ----------
+    A : (k, k, n) float array
+        Symmetric positive definite (only the lower triangle is read);
+        overwritten with the factor.
+    B : (k, m, n) float array
+        Right-hand sides; overwritten with the solutions.
+
+    Returns
+    -------
+    (k, m, n) float array
+        ``B``, solved.
+    """
+    k = A.shape[0]
+    for j in range(k):
+        if j:
+            A[j, j] -= np.einsum("ln,ln->n", A[j, :j], A[j, :j])
+        np.sqrt(A[j, j], out=A[j, j])
+        if j + 1 < k:
+            if j:
+                A[j + 1:, j] -= np.einsum("iln,ln->in", A[j + 1:, :j], A[j, :j])
+            A[j + 1:, j] /= A[j, j]
+    for j in range(k):  # L y = b
+        if j:
+            B[j] -= np.einsum("ln,lmn->mn", A[j, :j], B[:j])
+        B[j] /= A[j, j]
+    for j in range(k - 1, -1, -1):  # L^T x = y
+        if j + 1 < k:
+            B[j] -= np.einsum("ln,lmn->mn", A[j + 1:, j], B[j + 1:])
+        B[j] /= A[j, j]
+    return B
+
+
 def solve_weights_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
     """:func:`solve_weights` on the normal equations.
 
     .. math:: w_i = \\arg\\min_{w \\ge 0,\\ 1^T w = 1} w^T Q_i w - 2 q_i^T w
+
+    A primal active-set method, one step per vertex and sweep for all
+    vertices at once. On the free set ``F`` the equality-constrained
+    minimiser is ``w_F = a - \\nu b`` with ``Q_FF a = q_F``, ``Q_FF b = 1``
+    and ``\\nu = (1^T a - 1) / 1^T b`` (one batched Cholesky, two
+    right-hand sides); an infeasible candidate steps to the boundary and
+    fixes the blocking index, a feasible one releases the index of the most
+    negative multiplier ``g_j - \\bar g_F`` (``g = Q w - q``) or is optimal.
 
     Parameters
     ----------
@@ -158,62 +206,81 @@ def solve_weights_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
     converged : (N,) bool array
     """
     N, H = q.shape
-    scale = np.maximum(np.trace(Q, axis1=1, axis2=2) / H, 1e-300)
-    w = project_to_simplex(np.full((N, H), 1.0 / H) if w0 is None else np.asarray(w0, float))
-    free = w > 0
+    QT = np.ascontiguousarray(np.moveaxis(np.asarray(Q, float), 0, -1))  # (H, H, N)
+    qT = np.ascontiguousarray(np.asarray(q, float).T)  # (H, N)
+    scale = np.maximum(np.einsum("hhn->n", QT) / H, 1e-300)
+    if w0 is None:
+        w = np.full((N, H), 1.0 / H)
+    else:
+        w = np.asarray(w0, float)
+        # a warm start is usually on the simplex already (the sort of the projection costs)
+        if not ((w >= 0).all() and np.abs(w.sum(axis=1) - 1.0).max(initial=0.0) <= 1e-12):
+            w = project_to_simplex(w)
+    wT = np.ascontiguousarray(w.T)
+    freeT = wT > 0
     done = np.zeros(N, bool)
     max_sweeps = max_sweeps or 4 * H + 10
-    eye = np.eye(H)
+    diag = np.arange(H)
     sweeps = 0
+    act = np.arange(N)
     for sweeps in range(1, max_sweeps + 1):
-        act = np.where(~done)[0]
         if act.size == 0:
             break
-        Qa, qa, fa, wa = Q[act], q[act], free[act], w[act]
+        full = act.size == N
+        Qa = QT if full else QT[:, :, act]
+        qa = qT if full else qT[:, act]
+        fa = freeT if full else freeT[:, act]
+        wa = wT if full else wT[:, act]
         n = act.size
-        K = np.zeros((n, H + 1, H + 1))
-        m = fa[:, :, None] & fa[:, None, :]
-        K[:, :H, :H] = np.where(m, Qa, 0.0) + np.where(~fa, 1.0, 0.0)[:, :, None] * eye
-        K[:, :H, H] = fa
-        K[:, H, :H] = fa
-        K[:, :H, :H] += 1e-13 * scale[act, None, None] * eye * fa[:, :, None]
-        rhs = np.zeros((n, H + 1))
-        rhs[:, :H] = np.where(fa, qa, 0.0)
-        rhs[:, H] = 1.0
-        sol = np.linalg.solve(K, rhs[..., None])[..., 0]
-        cand = np.where(fa, sol[:, :H], 0.0)
+        m = fa[:, None, :] & fa[None, :, :]
+        A = np.where(m, Qa, 0.0)
+        A[diag, diag] += np.where(fa, 1e-13 * scale[act], 1.0)
+        B = np.empty((H, 2, n))
+        B[:, 0] = np.where(fa, qa, 0.0)
+        B[:, 1] = fa
+        _batched_cholesky_solve(A, B)
+        nu = (B[:, 0].sum(axis=0) - 1.0) / B[:, 1].sum(axis=0)
+        cand = np.where(fa, B[:, 0] - nu * B[:, 1], 0.0)
         neg = fa & (cand < 0)
-        blocked = neg.any(axis=1)
-        # vertices whose candidate is infeasible: step to the boundary, fix the blocking index
+        blocked = neg.any(axis=0)
+        wn, fn = wa.copy(), fa.copy()
         if blocked.any():
-            bi = np.where(blocked)[0]
-            wb, cb, nb = wa[bi], cand[bi], neg[bi]
+            # infeasible candidate: step to the boundary, fix the blocking index
+            bi = np.nonzero(blocked)[0]
+            wb, cb, nb = wa[:, bi], cand[:, bi], neg[:, bi]
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = np.where(nb, wb / (wb - cb), np.inf)
-            j = np.argmin(ratio, axis=1)
-            alpha = np.clip(ratio[np.arange(bi.size), j], 0.0, 1.0)
-            wn = wb + alpha[:, None] * (cb - wb)
-            wn[np.arange(bi.size), j] = 0.0
-            wn = np.maximum(wn, 0.0)
-            fb = fa[bi] & (wn > 0)
-            wa[bi] = wn / wn.sum(axis=1, keepdims=True)
-            fa[bi] = fb
-        # vertices whose candidate is feasible: take it, then check the multipliers
-        ok = np.where(~blocked)[0]
+            j = np.argmin(ratio, axis=0)
+            cols = np.arange(bi.size)
+            alpha = np.clip(ratio[j, cols], 0.0, 1.0)
+            wnb = wb + alpha * (cb - wb)
+            wnb[j, cols] = 0.0
+            np.maximum(wnb, 0.0, out=wnb)
+            fn[:, bi] = fa[:, bi] & (wnb > 0)
+            wn[:, bi] = wnb / wnb.sum(axis=0)
+        ok = np.nonzero(~blocked)[0]
+        finished = np.zeros(n, bool)
         if ok.size:
-            wa[ok] = cand[ok]
-            g = np.einsum("nhk,nk->nh", Qa[ok], wa[ok]) - qa[ok]
-            gf = np.where(fa[ok], g, 0.0).sum(axis=1) / fa[ok].sum(axis=1)
-            lam = np.where(fa[ok], np.inf, g - gf[:, None])
-            j = np.argmin(lam, axis=1)
-            lmin = lam[np.arange(ok.size), j]
-            release = lmin < -tol * scale[act[ok]]
-            fo = fa[ok]
-            fo[np.where(release)[0], j[release]] = True
-            fa[ok] = fo
-            done[act[ok[~release]]] = True
-        w[act], free[act] = wa, fa
-    return np.maximum(w, 0.0), sweeps, done
+            # feasible candidate: take it, then check the multipliers
+            wo = cand[:, ok]
+            wn[:, ok] = wo
+            g = np.einsum("hkn,kn->hn", Qa[:, :, ok], wo) - qa[:, ok]
+            fo = fa[:, ok]
+            gf = np.where(fo, g, 0.0).sum(axis=0) / fo.sum(axis=0)
+            lam = np.where(fo, np.inf, g - gf)
+            j = np.argmin(lam, axis=0)
+            cols = np.arange(ok.size)
+            release = lam[j, cols] < -tol * scale[act[ok]]
+            fo[j[release], cols[release]] = True
+            fn[:, ok] = fo
+            finished[ok[~release]] = True
+        if full:
+            wT, freeT = wn, fn
+        else:
+            wT[:, act], freeT[:, act] = wn, fn
+        done[act[finished]] = True
+        act = act[~finished]
+    return np.maximum(wT.T, 0.0), sweeps, done
 
 
 def weights_problem(rest, poses, handles, w0=None):
