@@ -115,3 +115,26 @@ def test_warm_up_on_a_vertex_subset_then_every_vertex(anim, monkeypatch):
     monkeypatch.setattr(sh, "MIN_WARMUP_VERTICES", 10 ** 9)  # too few vertices: no warm-up
     skipped = shippable_rig(vb, Y, X, w, 2, rigid=True, tol=0.0, max_iter=3, warmup_iter=5)
     np.testing.assert_allclose(skipped.handles, plain.handles)
+
+
+def test_extrapolated_rigid_handles_stay_rotations_and_affine_ones_are_linear():
+    from hsis_nlp.stages.shippable import _extrapolated
+    from hsis_nlp.synthetic import _rotation
+
+    rng = np.random.default_rng(7)
+    P, H = 3, 4
+    T = np.zeros((P, H, 3, 4))
+    axes = rng.normal(size=(P, H, 3))
+    T[..., :3] = _rotation(axes / np.linalg.norm(axes, axis=-1, keepdims=True),
+                           rng.uniform(0, 2, (P, H)))
+    T[..., 3] = rng.normal(size=(P, H, 3))
+    X = T.transpose(0, 2, 3, 1).reshape(-1, H)  # X[12p + 4r + c, h]
+    Xn = X + 0.05 * rng.normal(size=X.shape)
+    np.testing.assert_allclose(_extrapolated(X, Xn, 3.0, False), X + 3.0 * (Xn - X))
+    Xe = _extrapolated(X, Xn, 3.0, True)
+    orth, min_det = rigidity_violation(Xe)
+    assert orth < 1e-12 and min_det > 0.999
+    # translations are extrapolated as they are; a rotation already rigid stays itself
+    Te = Xe.reshape(P, 3, 4, H)
+    np.testing.assert_allclose(Te[:, :, 3], (X + 3.0 * (Xn - X)).reshape(P, 3, 4, H)[:, :, 3])
+    np.testing.assert_allclose(_extrapolated(X, X, 5.0, True), X, atol=1e-12)

@@ -60,7 +60,7 @@ def _handle_contribution(Xh, vb_s, P):
     return vb_s @ Xh.reshape(3 * P, 4).T
 
 
-def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None):
+def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None, energy=True):
     """SSDR's handle update: weighted Procrustes, one handle at a time.
 
     Parameters
@@ -78,12 +78,14 @@ def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None):
         Passes over the handles.
     order : sequence of int, optional
         Order of the handles in a pass (default 0..H-1).
+    energy : bool
+        Compute the energy (a pass over the vertices); else return None for it.
 
     Returns
     -------
     handles : (12P, H) float array
         Every block ``[R | t]`` with ``R`` a rotation.
-    energy : float
+    energy : float or None
         ``sum_i || V_i X w_i - y_i ||^2`` after the update.
     """
     N, R3 = Y.shape
@@ -110,8 +112,9 @@ def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None):
             G3[:, 3, h] = tp.reshape(R3)
     # the energy from the vertices (the moment form tr(G S G^T) - 2 tr(G A) + sum ||y||^2
     # cancels to round-off near a fit)
-    E = float(((reconstruct(X, np.asarray(weights, float), vb) - Y) ** 2).sum())
-    return X, E
+    if not energy:
+        return X, None
+    return X, float(((reconstruct(X, np.asarray(weights, float), vb) - Y) ** 2).sum())
 
 
 def _weighted_moments(vb, Y, weights):

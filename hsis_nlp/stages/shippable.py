@@ -30,12 +30,12 @@ from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
 
 #: support re-choice (swaps) every this many iterations: as good as every iteration, at a
 #: third of the cost (see TUNING.md)
-SWAP_EVERY = 3
+SWAP_EVERY = 5
 #: smallest vertex subset of a warm-up
 MIN_WARMUP_VERTICES = 500
 #: Procrustes passes over the rigid handles per iteration (each pass costs O(H^2 P), after
 #: one product over the vertices: see TUNING.md)
-RIGID_SWEEPS = 3
+RIGID_SWEEPS = 2
 #: extrapolation step along an iteration's handle change: start, growth on success, largest
 ALPHA_START, ALPHA_GROW, ALPHA_MAX = 2.0, 1.5, 8.0
 
@@ -163,7 +163,7 @@ def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress
         if should_stop is not None and should_stop():
             break
         if rigid:
-            Xn, _ = rigid_handles(vb, Y, sw.weights, X, sweeps=RIGID_SWEEPS)
+            Xn, _ = rigid_handles(vb, Y, sw.weights, X, sweeps=RIGID_SWEEPS, energy=False)
         else:
             Xn = handles_given_coefficients(sw.weights, vb, Y)
         if (it - 1) % swap_every == 0:
