@@ -42,7 +42,9 @@ COLUMNS = [
     ("iterations", "iterations"),
     ("evaluations", "evaluations"),
     ("seconds", "seconds"),
-    ("evaluations_per_second", "f / grad evals per s"),
+    ("f_per_second", "f evals/s"),
+    ("grad_per_second", "grad evals/s"),
+    ("evaluation", "evaluated by"),
     ("optimality", "optimality"),
     ("time_limit", "time limit (s)"),
 ]
@@ -166,6 +168,8 @@ def run_one(problem, solver, options=None, label=None):
     """
     from .problem_file import check_reference
 
+    from .shown_warnings import shown_warnings
+
     row = {
         "problem": label or problem_label(problem),
         "stage": problem.stage,
@@ -173,7 +177,9 @@ def run_one(problem, solver, options=None, label=None):
         "options": dict(options or {}),
     }
     try:
-        res = solve(problem, parse_spec(solver)[0], options)
+        with shown_warnings() as shown:
+            row["warnings"] = shown
+            res = solve(problem, parse_spec(solver)[0], options)
     except HsisError as exc:
         row.update(_error_row(str(exc)))
         return row
@@ -196,9 +202,10 @@ def run_one(problem, solver, options=None, label=None):
         "seconds": float(res.seconds),
         "build_seconds": float(res.build_seconds),
         # objective and gradient evaluations per second of the solve (what the
-        # formulation's evaluation costs, per back-end)
-        "evaluations_per_second": [res.evaluations / max(res.seconds, 1e-9),
-                                   res.gradient_evaluations / max(res.seconds, 1e-9)],
+        # formulation's evaluation costs, per back-end), and what evaluated them
+        "f_per_second": res.evaluations / max(res.seconds, 1e-9),
+        "grad_per_second": res.gradient_evaluations / max(res.seconds, 1e-9),
+        "evaluation": evaluated_by(problem, solver),
         "optimality": None if res.optimality is None else float(res.optimality),
         "message": res.message,
         "native_status": res.native_status,
@@ -215,6 +222,26 @@ def run_one(problem, solver, options=None, label=None):
     return row
 
 
+def evaluated_by(problem, solver):
+    """What evaluated the objective of a solve: ``"compiled C"``, ``"CasADi"`` or ``"own"``.
+
+    A back-end that declares ``USES_PROBLEM_FUNCTIONS = True`` (IPOPT, nlopt)
+    evaluates the Problem's CasADi functions: compiled C where the stage
+    compiled them (``problem.evaluation``), else CasADi's virtual machine.
+    The others evaluate the objective their own way (numpy).
+    """
+    from .backends import get_backend
+
+    try:
+        uses = getattr(get_backend(parse_spec(solver)[0]), "USES_PROBLEM_FUNCTIONS", False)
+    except HsisError:
+        return None
+    if not uses:
+        return "own"
+    ev = (problem.evaluation or {}).get("evaluation")
+    return "compiled C" if ev == "compiled" else "CasADi"
+
+
 def _error_row(reason):
     return {
         "status": Status.ERROR.value,
@@ -225,7 +252,9 @@ def _error_row(reason):
         "evaluations": 0,
         "seconds": 0.0,
         "build_seconds": 0.0,
-        "evaluations_per_second": None,
+        "f_per_second": None,
+        "grad_per_second": None,
+        "evaluation": None,
         "optimality": None,
         "message": reason,
         "native_status": None,
@@ -321,8 +350,8 @@ def _cell(key, v):
         return f"{v:g}" if v > 0 else "none"
     if key == "optimality":
         return f"{v:.2e}"
-    if key == "evaluations_per_second":
-        return " / ".join(f"{u:.4g}" for u in v)
+    if key in ("f_per_second", "grad_per_second"):
+        return f"{v:.4g}"
     return str(v)
 
 
@@ -354,11 +383,19 @@ def markdown_table(rows):
         for r in notes:
             msg = re.sub(r"\s+", " ", str(r["message"]))
             lines.append(f"- {r['problem']} / {r['solver']}: {r['status']}: {msg}")
+    warned = [r for r in rows if r.get("warnings")]
+    if warned:
+        lines += ["", "Warnings:", ""]
+        for r in warned:
+            for msg in r["warnings"]:
+                msg = re.sub(r"\s+", " ", str(msg))
+                lines.append(f"- {r['problem']} / {r['solver']}: {msg}")
     return "\n".join(lines) + "\n"
 
 
 def write_csv(rows, path):
-    """Write the table as CSV (the :data:`COLUMNS` plus stage, reference, tolerance, message).
+    """Write the table as CSV (the :data:`COLUMNS` plus stage, reference, tolerance, message,
+    and the warnings shown during each solve).
 
     Parameters
     ----------
@@ -367,12 +404,18 @@ def write_csv(rows, path):
         Written atomically.
     """
     keys = [k for k, _ in COLUMNS] + ["better", "stage", "reference", "reference_tolerance",
-                                      "build_seconds", "native_status", "message"]
+                                      "build_seconds", "native_status", "message", "warnings"]
+
+    def cell(v):
+        if v is None:
+            return ""
+        return "; ".join(map(str, v)) if isinstance(v, list) else v
+
     with atomic_open(path, "w") as fh:
         w = csv.writer(fh)
         w.writerow(keys)
         for r in rows:
-            w.writerow(["" if r.get(k) is None else r.get(k) for k in keys])
+            w.writerow([cell(r.get(k)) for k in keys])
 
 
 def plot_histories(rows, out_dir, batch=None):

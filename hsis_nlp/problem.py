@@ -125,9 +125,12 @@ class Problem:
         The builder's options (JSON-ready).
     metrics : callable, optional
         ``metrics(x) -> dict`` of stage-defined quality numbers (E_RMS ...).
-    hess_lag : casadi.Function, optional
+    hess_lag : casadi.Function or callable, optional
         Exact Hessian of the Lagrangian, ``(x, p, lam_f, lam_g) -> upper
-        triangle``, for stages where CasADi's own would be slow to build.
+        triangle``, for stages where CasADi's own would be slow to build
+        (or cannot be built: a compiled objective has first derivatives
+        only); or a function of no arguments that builds it, called on first
+        use of :meth:`hessian_of_lagrangian` (``hess_lag`` is None until then).
     numeric_f : callable, optional
         ``x -> f(x)`` in numpy, the same objective as ``f`` (see
         :meth:`evaluate`).
@@ -142,6 +145,10 @@ class Problem:
         manifest, its reference values (or None) and the manifest's path.
     solver_cache : dict
         Back-ends' per-problem caches (IPOPT's built solvers).
+    evaluation : dict, optional
+        How the CasADi objective is evaluated, set when it is built by a
+        stage that compiles it (``{"evaluation": "compiled" | "plain",
+        "reason": ...}``; :func:`hsis_nlp.compiled.summed_map`).
     """
 
     stage: str
@@ -168,6 +175,7 @@ class Problem:
     reference: dict = None
     source: str = None
     solver_cache: dict = field(default_factory=dict)
+    evaluation: dict = None
 
     def __post_init__(self):
         sym = type(self.x)
@@ -192,6 +200,10 @@ class Problem:
             # expression (the alternating one, with numeric_f) does not pay for it
             self._f_builder = self.f
             del self.f
+        self._hess_lag_builder = None
+        if self.hess_lag is not None and not isinstance(self.hess_lag, ca.Function):
+            # built on first use by hessian_of_lagrangian()
+            self._hess_lag_builder, self.hess_lag = self.hess_lag, None
         self._fun_cache = {}
 
     def __getattr__(self, name):
@@ -204,6 +216,12 @@ class Problem:
             self._fg = ca.Function("fg", [self.x, self.p], [self.f, self.g])
             return self._fg
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def hessian_of_lagrangian(self):
+        """The ``hess_lag`` Function (built now if the stage gave a builder), or None."""
+        if self.hess_lag is None and self._hess_lag_builder is not None:
+            self.hess_lag, self._hess_lag_builder = self._hess_lag_builder(), None
+        return self.hess_lag
 
     @property
     def n(self):

@@ -59,6 +59,8 @@ _LINEAR_SOLVERS = ("mumps", "spral")
 TIME_OPTION = "max_wall_time"
 #: options IPOPT takes but does not document
 _UNDOCUMENTED = {"sb"}
+#: IPOPT evaluates the Problem's own CasADi functions (hsis_nlp.compare says which)
+USES_PROBLEM_FUNCTIONS = True
 
 
 def accepts(problem, algorithm=None):
@@ -190,9 +192,10 @@ def build(problem, options=None):
         plugin.setdefault("print_time", False)
         plugin.setdefault("error_on_fail", False)
         plugin["ipopt"] = ipopt_opts
-        if (problem.hess_lag is not None
-                and ipopt_opts.get("hessian_approximation", "exact") == "exact"):
-            plugin["hess_lag"] = problem.hess_lag
+        if ipopt_opts.get("hessian_approximation", "exact") == "exact":
+            hess_lag = problem.hessian_of_lagrangian()
+            if hess_lag is not None:
+                plugin["hess_lag"] = hess_lag
         t = time.perf_counter()
         try:
             cache[key] = ca.nlpsol("ipopt_" + problem.stage, "ipopt", problem.nlp(), plugin)

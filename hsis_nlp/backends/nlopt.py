@@ -96,6 +96,8 @@ MIN_SECONDS = 1e-9
 OPTIONAL = {"stopval": float, "local": str}
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "maxtime"
+#: nlopt's callbacks are the Problem's own CasADi functions (hsis_nlp.compare says which)
+USES_PROBLEM_FUNCTIONS = True
 
 _CODE_NAMES = {
     1: "SUCCESS",
