@@ -58,6 +58,9 @@ FLAT_DEFAULTS = {
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
     "varpro": {"max_time": 60.0},
 }
+#: the flat of a rigid rig's dense start (``skin(rigid=True)``), over FLAT_DEFAULTS: fewer
+#: warm-up sweeps (see TUNING.md: lower K=4 rigid E_RMS on every shared case)
+RIGID_FLAT_DEFAULTS = {"alternating": {"warmup_iter": 100}}
 #: the constraints are linear: IPOPT may keep their Jacobians (faster, see TUNING.md)
 MVES_IPOPT = {"max_iter": 500, "tol": 1e-8, "mu_strategy": "adaptive",
               "jac_c_constant": "yes", "jac_d_constant": "yes"}
@@ -218,9 +221,17 @@ def skin_options(**given):
 
 
 def flat_options(options):
-    """The closest flat's back-end options: :data:`FLAT_DEFAULTS` under the user's."""
+    """The closest flat's back-end options: :data:`FLAT_DEFAULTS` under the user's.
+
+    A K-sparse rigid rig (``rigid`` with ``max_influences``) starts its
+    alternation from the regions of a dense rig on a shorter flat
+    (:data:`RIGID_FLAT_DEFAULTS`): those rigs had lower E_RMS, in less time,
+    than from the dense default's.
+    """
     base = options.flat_solver.partition(":")[0]
-    return {**FLAT_DEFAULTS.get(base, {}), **(options.flat_options or {})}
+    shippable_rigid = options.rigid and options.max_influences is not None
+    rigid = RIGID_FLAT_DEFAULTS.get(base, {}) if shippable_rigid else {}
+    return {**FLAT_DEFAULTS.get(base, {}), **rigid, **(options.flat_options or {})}
 
 
 @dataclass

@@ -64,6 +64,10 @@ def test_skin_k4_rigid_rig(anim, dense):
                                atol=1e-9)
     assert (np.linalg.det(A) > 0).all()
     assert ((rig.weights > 0).sum(axis=1) <= 2).all()
+    # its dense start used the rigid rig's shorter flat (pipeline.RIGID_FLAT_DEFAULTS)
+    from hsis_nlp.pipeline import RIGID_FLAT_DEFAULTS
+    fo = report["stages"]["closest_flat"]["solver_options"]
+    assert fo["warmup_iter"] == RIGID_FLAT_DEFAULTS["alternating"]["warmup_iter"]
     e = evaluate(anim.rest, anim.poses, rig)["e_rms"]
     assert e == pytest.approx(report["e_rms"])
     # a rigid ground truth with 2 influences is far better than cutting the dense rig
@@ -138,3 +142,16 @@ def test_extrapolated_rigid_handles_stay_rotations_and_affine_ones_are_linear():
     Te = Xe.reshape(P, 3, 4, H)
     np.testing.assert_allclose(Te[:, :, 3], (X + 3.0 * (Xn - X)).reshape(P, 3, 4, H)[:, :, 3])
     np.testing.assert_allclose(_extrapolated(X, X, 5.0, True), X, atol=1e-12)
+
+
+def test_rigid_flat_defaults_yield_to_the_users_and_leave_other_rigs_alone():
+    from hsis_nlp.pipeline import FLAT_DEFAULTS, RIGID_FLAT_DEFAULTS, flat_options, skin_options
+
+    short = RIGID_FLAT_DEFAULTS["alternating"]["warmup_iter"]
+    dense = FLAT_DEFAULTS["alternating"]["warmup_iter"]
+    assert short != dense
+    assert flat_options(skin_options(rigid=True, max_influences=4))["warmup_iter"] == short
+    assert flat_options(skin_options(max_influences=4))["warmup_iter"] == dense
+    assert flat_options(skin_options(rigid=True))["warmup_iter"] == dense
+    given = skin_options(rigid=True, max_influences=4, flat_options={"warmup_iter": 7})
+    assert flat_options(given)["warmup_iter"] == 7
