@@ -52,6 +52,9 @@ def worker(spec_path, result_path):
         out["n_vertices"], out["n_poses"] = int(rest.shape[0]), int(poses.shape[0])
         out["rss_input_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         out["input_mib"] = (rest.nbytes + poses.nbytes) / 2 ** 20
+        from hsis_nlp.memory import estimate_peak_mib
+
+        out["estimate_mib"] = estimate_peak_mib(rest.shape[0], poses.shape[0], spec["H"])
         t = time.perf_counter()
         _, rep = skin(rest, faces, poses, handles=spec["H"])
         out["seconds"] = time.perf_counter() - t
@@ -115,10 +118,11 @@ def write(out_dir, args, done, skipped, started):
              f"{started}; git {_git()}. Generated creature animations (hsis_nlp.synthetic, "
              f"{args.gt_handles} ground-truth handles, noise 1e-4). One subprocess per point; "
              "`peak MiB` is its ru_maxrss; `above input` subtracts the peak after imports and "
-             "generating the input (which the method cannot avoid). Shared 2-core machine: "
-             "times are noisy.", "",
+             "generating the input (which the method cannot avoid); `estimate` is the peak "
+             "that `skin` estimates before it starts (hsis_nlp.memory). Shared 2-core "
+             "machine: times are noisy.", "",
              "| N | P | input MiB | s (skin) | per_vertex | closest_flat | mves | weights | refine "
-             "| peak MiB | above input | E_RMS | MVES |", "|" + "---|" * 13]
+             "| peak MiB | estimate | above input | E_RMS | MVES |", "|" + "---|" * 14]
     for d in done:
         st = d.get("stages", {})
         lines.append("| " + " | ".join([
@@ -126,7 +130,8 @@ def write(out_dir, args, done, skipped, started):
             _f(d.get("seconds"), "{:.1f}"),
             *[_f(st.get(k), "{:.1f}") for k in ("per_vertex", "closest_flat", "mves", "weights",
                                                 "refine")],
-            _f(d.get("peak_mib"), "{:.0f}"), _f(_above(d), "{:.0f}"), _f(d.get("e_rms"), "{:.4f}"),
+            _f(d.get("peak_mib"), "{:.0f}"), _f(d.get("estimate_mib"), "{:.0f}"),
+            _f(_above(d), "{:.0f}"), _f(d.get("e_rms"), "{:.4f}"),
             ("at its minimum" if d.get("mves_complete") else "limit reached")
             if d.get("ok") else d.get("error", "failed")]) + " |")
     if skipped:
