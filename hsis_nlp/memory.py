@@ -18,7 +18,7 @@ BASE_MIB = 140.0
 #: (N, 12P) float arrays alive at the peak of Stage 1 (see TUNING.md)
 PER_VERTEX_ARRAYS = 2.0
 #: (P, N, 3) float copies of the input alive at that peak (see TUNING.md)
-INPUT_COPIES = 5.0
+INPUT_COPIES = 6.0
 #: (N, H, H) float arrays (MVES and weight Gram terms, flat kernels)
 GRAM_ARRAYS = 3.0
 
