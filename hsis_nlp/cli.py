@@ -237,6 +237,10 @@ def _skin_arguments(parser):
                         "(texture coordinates, materials, skinned normals) with new positions")
     parser.add_argument("--save-problems", metavar="DIR",
                         help="save the stage problems solved as problem files in DIR")
+    parser.add_argument("--reference-time", type=float, metavar="SECONDS",
+                        help="with --save-problems: give the saved closest-flat problem a "
+                        "reference, the objective of one long varpro run (tol 0) of SECONDS "
+                        "(takes that long; hsis_nlp.reference)")
     _skin_options(parser)
 
 
@@ -437,10 +441,17 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
     if problems:
         from .problem_file import problem_stem, save_problem
 
+        from .reference import LONG_RUN, long_run_reference
+
         written = []
+        seconds = getattr(args, "reference_time", None)
         for prob in problems:
+            prov = {"command": "hsis skin", **(pose_sources or {})}
+            ref = None
+            if seconds and prob.stage in LONG_RUN:
+                ref, prov["reference"] = long_run_reference(prob, seconds)
             m = save_problem(problems_out.path / problem_stem(prob.stage, prob.name), prob,
-                             provenance={"command": "hsis skin", **(pose_sources or {})})
+                             reference=ref, provenance=prov)
             written += [m.name, m.with_suffix(".npz").name]
         problems_out.adopt(written)
     return rig, report, out_written
@@ -474,6 +485,12 @@ def _skin(args):
     check_folder(args.out, "-o")
     if args.save_problems:
         check_folder(args.save_problems, "--save-problems")
+    if getattr(args, "reference_time", None) is not None:
+        if not args.save_problems:
+            raise HsisError("--reference-time: only with --save-problems DIR (it gives the "
+                            "saved flat problem its reference)")
+        if not args.reference_time > 0:
+            raise HsisError(f"--reference-time: expected seconds > 0, got {args.reference_time}")
     anim = load_animation(args.rest, _poses_spec(args.poses))
     rest, faces, poses = anim
     out, pout = _check_skin_outputs(args, args.out, anim)

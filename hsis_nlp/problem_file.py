@@ -628,6 +628,12 @@ def _recipe_key(recipe, files):
     return h.hexdigest()[:16]
 
 
+def _reference_provenance(recipe):
+    """How the recipe's reference was obtained (its ``obtained`` entry, else its note)."""
+    ref = recipe.get("reference") or {}
+    return ref.get("obtained") or ref.get("note")
+
+
 def compile_recipe(path, cache=None, force=False):
     """Compile a recipe into a problem file in the cache (once; reused after).
 
@@ -695,6 +701,7 @@ def compile_recipe(path, cache=None, force=False):
         m = json.loads(manifest_path.read_text())
         if m.get("reference") != recipe.get("reference"):
             m["reference"] = recipe.get("reference")
+            m.setdefault("provenance", {})["reference"] = _reference_provenance(recipe)
             with atomic_open(manifest_path, "w", error=ProblemError) as f:
                 f.write(_dumps(m) + "\n")
         return manifest_path
@@ -710,5 +717,6 @@ def compile_recipe(path, cache=None, force=False):
         "n_vertices": int(anim.n_vertices),
         "initial_point": "PCA of the Stage-1 per-vertex transformations",
         "coordinates": "normalised (rest centroid 0, half bbox diagonal 1)",
+        "reference": _reference_provenance(recipe),
     }
     return save_problem(stem, problem, reference=recipe.get("reference"), provenance=prov)
