@@ -679,6 +679,11 @@ def _print_result(problem, result, ref, out):
     w(f"violation    {result.constraint_violation:.3e}\n")
     w(f"iterations   {result.iterations}   evaluations {result.evaluations}\n")
     w(f"seconds      {result.seconds:.3f}   (building the solver {result.build_seconds:.3f})\n")
+    from .compare import evaluated_by
+
+    per_s = max(result.seconds, 1e-9)
+    w(f"evaluations  f {result.evaluations / per_s:.4g}/s, gradient "
+      f"{result.gradient_evaluations / per_s:.4g}/s ({evaluated_by(problem, result.solver)})\n")
     for k, v in problem.stage_metrics(result.x).items():
         w(f"{k:<12} {v:.6g}\n")
     if ref is None:

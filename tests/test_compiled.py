@@ -192,3 +192,20 @@ def test_compare_shows_the_warning_when_nothing_compiles(anim, cache, monkeypatc
     assert rows[0]["evaluation"] == "CasADi"
     assert any("not compiled" in w for w in rows[0]["warnings"])
     assert "Warnings:" in markdown_table(rows) and "not compiled" in markdown_table(rows)
+
+
+@needs_cc
+def test_hsis_solve_prints_the_evaluation_rates_and_what_evaluated(cache, capsys, monkeypatch):
+    from pathlib import Path
+
+    from hsis_nlp.cli import main
+
+    flat = Path(__file__).resolve().parent.parent / "problems" / "tube-h3-flat.json"
+    assert main(["solve", str(flat), "--solver", "nlopt:LD_LBFGS"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("evaluations  f"))
+    assert line.endswith("(compiled C)") and float(line.split()[2].rstrip("/s,")) > 0
+    assert main(["solve", str(flat), "--solver", "alternating"]) == 0
+    assert "(own)" in capsys.readouterr().out
+    monkeypatch.setenv("HSIS_CC", "none")
+    assert main(["solve", str(flat), "--solver", "ipopt"]) == 0
+    assert "(CasADi)" in capsys.readouterr().out
