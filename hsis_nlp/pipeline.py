@@ -93,7 +93,7 @@ STATIC_MOTION = 1e-9
 REFINE_TOL = 1e-3
 #: stopping rule of the K-sparse / rigid alternation (stages/shippable.py)
 SHIPPABLE_TOL = 1e-4
-SHIPPABLE_MAX_ITER = 20
+SHIPPABLE_MAX_ITER = 30
 #: warm-up iterations on a quarter of the vertices first: a lower E_RMS in less time than
 #: as many iterations on every vertex (see TUNING.md)
 SHIPPABLE_WARMUP_ITER = 40
