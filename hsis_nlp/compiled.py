@@ -36,6 +36,8 @@ from pathlib import Path
 
 import casadi as ca
 
+from .output import cache_folder, file_sha256
+
 #: compiler flags; -O1 measured as fast as -O2 here and compiles in half the time (TUNING.md)
 CFLAGS = ("-O1", "-fPIC", "-shared")
 #: seconds a compilation may take before it is abandoned (and the plain expression used)
@@ -52,9 +54,7 @@ def cache_dir():
     -------
     pathlib.Path
     """
-    env = os.environ.get("HSIS_CACHE")
-    base = Path(env).expanduser() if env else Path.home() / ".cache" / "hsis_nlp"
-    return base / "compiled"
+    return cache_folder("compiled")
 
 
 def compiler():
@@ -80,14 +80,6 @@ def compiler():
 
 class CompileError(RuntimeError):
     """The C compiler failed (its message is the error's text)."""
-
-
-def _sha256_file(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def library(name, source, functions, cc=None, folder=None):
@@ -132,7 +124,7 @@ def library(name, source, functions, cc=None, folder=None):
     if so.is_file() and record.is_file():
         try:
             meta = json.loads(record.read_text())
-            if meta.get("sha256") == _sha256_file(so) and _loads(so, functions):
+            if meta.get("sha256") == file_sha256(so) and _loads(so, functions):
                 info["cached"] = True
                 return so, info
         except (OSError, ValueError):
@@ -153,7 +145,7 @@ def library(name, source, functions, cc=None, folder=None):
             raise CompileError(f"{cc} could not be run: {exc}") from exc
         if out.returncode != 0 or not tmp_so.is_file():
             raise CompileError(f"{cc} failed ({out.returncode}): {out.stderr.strip()[-2000:]}")
-        digest = _sha256_file(tmp_so)
+        digest = file_sha256(tmp_so)
         # the library first, then its record: a record always describes a whole library
         os.replace(tmp_so, so)
         tmp_record = Path(tmpdir) / "record.json"

@@ -53,6 +53,19 @@ def _umask():
 _FILE_MODE = 0o666 & ~_umask()
 
 
+def cache_folder(name):
+    """A folder for caches, outside any repository: ``$HSIS_CACHE/NAME`` if set, else
+    ``~/.cache/hsis_nlp/NAME``.
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    env = os.environ.get("HSIS_CACHE")
+    base = Path(env).expanduser() if env else Path.home() / ".cache" / "hsis_nlp"
+    return base / name
+
+
 def file_sha256(path):
     """SHA-256 hex digest of a file's bytes."""
     h = hashlib.sha256()

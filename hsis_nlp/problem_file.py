@@ -47,7 +47,7 @@ from . import __version__
 from .errors import HsisError, ProblemError
 from .jsonable import NotJSON, jsonable
 from .normalised import normalise_animation
-from .output import atomic_open, check_folder
+from .output import atomic_open, cache_folder, check_folder
 from .versions import versions
 
 #: the manifest format this module writes (and the only one it reads)
@@ -574,9 +574,7 @@ def cache_dir():
     -------
     pathlib.Path
     """
-    env = os.environ.get("HSIS_CACHE")
-    base = Path(env).expanduser() if env else Path.home() / ".cache" / "hsis_nlp"
-    return base / "problems"
+    return cache_folder("problems")
 
 
 def flat_problem_from_animation(rest, faces, poses, n_handles):
