@@ -130,6 +130,7 @@ def library(name, source, functions, cc=None, folder=None):
         except (OSError, ValueError):
             pass  # unreadable record: compile again
     folder.mkdir(parents=True, exist_ok=True)
+    _remove_stale_builds(folder, name)
     t = time.perf_counter()
     tmpdir = tempfile.mkdtemp(prefix=f".{name}-", dir=folder)
     try:
@@ -158,6 +159,23 @@ def library(name, source, functions, cc=None, folder=None):
         raise CompileError(f"the compiled library {so} does not load in CasADi")
     info["seconds"] = time.perf_counter() - t
     return so, info
+
+
+def _remove_stale_builds(folder, name):
+    """Remove build folders ``.NAME-*`` of this cache older than :data:`COMPILE_TIMEOUT`.
+
+    A process stopped hard (a second Ctrl-C, SIGKILL) leaves its build folder
+    behind; no build that old can still be running, as it would have been
+    abandoned.
+    """
+    import time
+
+    for d in Path(folder).glob(f".{name}-*"):
+        try:
+            if d.is_dir() and time.time() - d.stat().st_mtime > COMPILE_TIMEOUT:
+                shutil.rmtree(d, ignore_errors=True)
+        except OSError:
+            pass
 
 
 def _loads(so, functions):

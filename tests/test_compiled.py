@@ -209,3 +209,22 @@ def test_hsis_solve_prints_the_evaluation_rates_and_what_evaluated(cache, capsys
     monkeypatch.setenv("HSIS_CC", "none")
     assert main(["solve", str(flat), "--solver", "ipopt"]) == 0
     assert "(CasADi)" in capsys.readouterr().out
+
+
+def test_a_stale_build_folder_is_removed_and_a_fresh_one_kept(tmp_path):
+    import os
+    import time
+
+    from hsis_nlp.compiled import COMPILE_TIMEOUT, _remove_stale_builds
+
+    old = tmp_path / ".hsis_flat-old"
+    new = tmp_path / ".hsis_flat-new"
+    other = tmp_path / ".other-old"
+    for d in (old, new, other):
+        d.mkdir()
+        (d / "hsis_flat.so").write_bytes(b"x")
+    past = time.time() - 2 * COMPILE_TIMEOUT
+    os.utime(old, (past, past))
+    os.utime(other, (past, past))
+    _remove_stale_builds(tmp_path, "hsis_flat")
+    assert not old.exists() and new.exists() and other.exists()
