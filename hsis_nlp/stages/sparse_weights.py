@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ..bilinear import vertex_matrices
+from ..bilinear import lbs_grams, vertex_matrices
 from ..errors import ProblemError
 from ..problem import Block, Problem
 from .per_vertex import homogeneous, stacked_positions
@@ -79,7 +79,7 @@ def gram(G, Y):
 
 
 def handle_gram(handles, vb, Y):
-    """:func:`gram` of ``G_i = V_i X`` without keeping the (N, 3P, H) array.
+    """:func:`gram` of ``G_i = V_i X`` without forming ``G_i`` (:func:`~hsis_nlp.bilinear.lbs_grams`).
 
     Parameters
     ----------
@@ -92,7 +92,7 @@ def handle_gram(handles, vb, Y):
     Q, q, c
         As :func:`gram`.
     """
-    return gram(vertex_matrices(handles, vb), Y)
+    return lbs_grams(handles, vb, Y)
 
 
 def support_gram(handles, vb, Y, support):
@@ -111,8 +111,10 @@ def support_gram(handles, vb, Y, support):
     qs : (N, K) float array
     c : (N,) float array
     """
-    Gs = np.take_along_axis(vertex_matrices(handles, vb), support[:, None, :], axis=2)
-    return gram(Gs, Y)
+    Q, q, c = lbs_grams(handles, vb, Y)
+    S = np.asarray(support, dtype=np.intp)
+    return (Q[np.arange(len(S))[:, None, None], S[:, :, None], S[:, None, :]],
+            np.take_along_axis(q, S, axis=1), c)
 
 
 def solve_fixed_support(handles, vb, Y, current):
