@@ -121,14 +121,20 @@ def test_handles_from_rows_is_handles_given_coefficients():
     np.testing.assert_allclose(X, np.ascontiguousarray(Gt.T).reshape(-1, 4), rtol=1e-8, atol=1e-9)
 
 
-def test_each_als_half_step_lowers_the_energy_without_the_guard():
-    # _sweeps keeps a sweep only when it lowers E, so its history cannot rise: what must
-    # hold is that each half-step is the exact minimiser it claims to be, unguarded
+def _noisy_flat_start():
+    """A 3-handle flat problem (400 vertices, 4 poses) with noise: a perturbed start, the
+    generating flat, vb, Y."""
     rng = np.random.default_rng(3)
     Wtrue, vb, Y = _problem(rng, N=400, P=4, H=3)
     C = np.column_stack([np.ones(400), rng.standard_normal((400, 2))])
     Y = reconstruct(Wtrue, C, vb) + 1e-3 * rng.standard_normal(Y.shape)
-    W = Wtrue + 0.1 * rng.standard_normal(Wtrue.shape)
+    return Wtrue + 0.1 * rng.standard_normal(Wtrue.shape), Wtrue, vb, Y
+
+
+def test_each_als_half_step_lowers_the_energy_without_the_guard():
+    # _sweeps keeps a sweep only when it lowers E, so its history cannot rise: what must
+    # hold is that each half-step is the exact minimiser it claims to be, unguarded
+    W, _, vb, Y = _noisy_flat_start()
 
     def explicit(W, C):
         return float(((reconstruct(W, C, vb) - Y) ** 2).sum())
@@ -145,11 +151,7 @@ def test_each_als_half_step_lowers_the_energy_without_the_guard():
 
 
 def test_extrapolated_sweeps_beat_plain_als_in_the_same_sweeps():
-    rng = np.random.default_rng(3)
-    Wtrue, vb, Y = _problem(rng, N=400, P=4, H=3)
-    C = np.column_stack([np.ones(400), rng.standard_normal((400, 2))])
-    Y = reconstruct(Wtrue, C, vb) + 1e-3 * rng.standard_normal(Y.shape)
-    W0 = Wtrue + 0.1 * rng.standard_normal(Wtrue.shape)
+    W0, Wtrue, vb, Y = _noisy_flat_start()
     W, E, status, message, it, hist = _sweeps(W0, vb, Y, 30, 0.0, 0.0, np.inf, True)
     _, E_plain, *_ = _sweeps(W0, vb, Y, 30, 0.0, 0.0, np.inf, False)
     assert E == pytest.approx(flat_energy(W, vb, Y), rel=1e-12)
