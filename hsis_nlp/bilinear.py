@@ -433,7 +433,9 @@ def lbs_grams(X, vb, Y):
 
     ``G_i = V_i X`` is never formed: with ``W = [0, X]`` the augmented Gram
     matrix of :func:`_augmented_gram` is ``[[Q_i, -q_i], [-q_i^T, ||y_i||^2]]``
-    (O(N H^2) memory instead of O(N P H)).
+    (O(N H^2) memory instead of O(N P H)). ``Q`` and ``q`` are views of
+    batch-last arrays (``np.moveaxis(Q, 0, -1)`` is the contiguous (H, H, N)
+    storage, ``q.T`` the (H, N) one), the layout of the batched weight solvers.
 
     Parameters
     ----------
@@ -450,15 +452,26 @@ def lbs_grams(X, vb, Y):
     """
     H = X.shape[1]
     W = np.column_stack([np.zeros(X.shape[0]), X])
+    Ap = _augmented_gram(W, vb, Y)
+    full, last, corner = _gram_rows(H)
+    QT = Ap[full].reshape(H, H, -1)
+    qT = Ap[last]
+    np.negative(qT, out=qT)
+    return np.moveaxis(QT, -1, 0), qT.T, Ap[corner].copy()
+
+
+@functools.lru_cache(maxsize=None)
+def _gram_rows(H):
+    """Rows of the packed augmented Gram (:func:`_packed_layout` of ``H + 1``) holding
+    ``Q`` (all H x H entries, row-major), ``-q`` and ``||y||^2``."""
     off, rows, cols = _packed_layout(H + 1)
-    Ap = _augmented_gram(W, vb, Y)[:off[H + 1]]
-    N = vb.shape[0]
-    inner = rows < H
-    Q = np.empty((N, H, H))
-    Q[:, rows[inner], cols[inner]] = Ap[inner].T
-    Q[:, cols[inner], rows[inner]] = Ap[inner].T
-    last = off[1:H + 1] - 1  # row H of columns 0..H-1
-    return Q, -Ap[last].T.copy(), Ap[off[H + 1] - 1].copy()
+    at = np.empty((H + 1, H + 1), dtype=np.intp)
+    at[rows, cols] = np.arange(off[H + 1])
+    at[cols, rows] = np.arange(off[H + 1])
+    full, last = at[:H, :H].ravel(), at[H, :H].copy()
+    for a in (full, last):
+        a.flags.writeable = False
+    return full, last, int(at[H, H])
 
 
 def flat_energy(W, vb, Y, constants=None, ridge=1e-12):

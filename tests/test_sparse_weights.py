@@ -60,6 +60,26 @@ def test_support_qp_is_exact_and_k_sparse():
                                              abs=1e-12)
 
 
+def test_support_qp_handles_singular_supports_warm_starts_and_one_handle():
+    rest, poses, X, vb, Y = _random_rig(N=30, H=9, seed=7)
+    X = X.copy()
+    X[:, 8] = X[:, 7]  # two identical handles: Q_SS singular on supports holding both
+    Q, q, c = handle_gram(X, vb, Y)
+    rng = np.random.default_rng(8)
+    S = np.array([np.r_[7, 8, rng.choice(7, 4, replace=False)] for _ in range(30)])
+    w0 = rng.normal(size=(30, 9))  # off the simplex: projected
+    sw = solve_on_support(Q, q, c, S, w0=w0)
+    assert np.isfinite(sw.energy).all() and (sw.weights >= 0).all()
+    np.testing.assert_allclose(sw.weights.sum(axis=1), 1.0, atol=1e-12)
+    for i in range(30):
+        assert sw.energy[i] == pytest.approx(_brute_force(Q[i], q[i], c[i], S[i]), rel=1e-8,
+                                             abs=1e-10)
+    one = solve_on_support(Q, q, c, S[:, :1])
+    np.testing.assert_array_equal(one.weights[np.arange(30), S[:, 0]], 1.0)
+    np.testing.assert_allclose(one.energy, Q[np.arange(30), S[:, 0], S[:, 0]]
+                               - 2 * q[np.arange(30), S[:, 0]] + c, rtol=1e-12)
+
+
 def test_greedy_and_swaps_never_lose_and_find_good_supports():
     rest, poses, X, vb, Y = _random_rig(seed=2)
     Q, q, c = handle_gram(X, vb, Y)

@@ -19,8 +19,9 @@ written on the normal equations ``Q_i = G_i^T G_i``, ``q_i = G_i^T y_i``,
 - the current support (re-solved for the new handles) is always a candidate,
   so that alternating with a handle update never increases the error.
 
-Every QP is solved for all vertices (and all candidate supports) at once by
-the batched active-set solver of Stage 4 (:func:`solve_weights_gram`).
+Every QP, and the choice of supports per vertex, runs in the compiled
+kernels of :mod:`~hsis_nlp.stages.support_qp` (an active-set method per
+vertex, the one of Stage 4's batched solver).
 :func:`sparse_weights_problem` writes the QP on a fixed support as one
 block-sparse CasADi NLP for the generic back-ends (stage ``"sparse_weights"``).
 """
@@ -35,7 +36,7 @@ from ..bilinear import lbs_grams, vertex_matrices
 from ..errors import ProblemError
 from ..problem import Block, Problem
 from .per_vertex import homogeneous, stacked_positions
-from .weights import solve_weights_gram
+from . import support_qp
 
 
 class SparseWeights(NamedTuple):
@@ -57,13 +58,16 @@ class SparseWeights(NamedTuple):
     energy: np.ndarray
 
 
-def gram(G, Y):
-    """Normal equations of the per-vertex weight problems.
+def handle_gram(handles, vb, Y):
+    """Normal equations of the per-vertex weight problems (:func:`~hsis_nlp.bilinear.lbs_grams`).
+
+    ``Q_i = G_i^T G_i``, ``q_i = G_i^T y_i``, ``c_i = ||y_i||^2`` for
+    ``G_i = V_i X``, without forming ``G_i``.
 
     Parameters
     ----------
-    G : (N, 3P, H) float array
-        ``V_i X``.
+    handles : (12P, H) float array
+    vb : (N, 4) float array
     Y : (N, 3P) float array
 
     Returns
@@ -72,49 +76,7 @@ def gram(G, Y):
     q : (N, H) float array
     c : (N,) float array
     """
-    Q = np.einsum("nrh,nrk->nhk", G, G, optimize=True)
-    q = np.einsum("nrh,nr->nh", G, Y, optimize=True)
-    c = np.einsum("nr,nr->n", Y, Y)
-    return Q, q, c
-
-
-def handle_gram(handles, vb, Y):
-    """:func:`gram` of ``G_i = V_i X`` without forming ``G_i`` (:func:`~hsis_nlp.bilinear.lbs_grams`).
-
-    Parameters
-    ----------
-    handles : (12P, H) float array
-    vb : (N, 4) float array
-    Y : (N, 3P) float array
-
-    Returns
-    -------
-    Q, q, c
-        As :func:`gram`.
-    """
     return lbs_grams(handles, vb, Y)
-
-
-def support_gram(handles, vb, Y, support):
-    """:func:`gram` restricted to each vertex's support.
-
-    Parameters
-    ----------
-    handles : (12P, H) float array
-    vb : (N, 4) float array
-    Y : (N, 3P) float array
-    support : (N, K) int array
-
-    Returns
-    -------
-    Qs : (N, K, K) float array
-    qs : (N, K) float array
-    c : (N,) float array
-    """
-    Q, q, c = lbs_grams(handles, vb, Y)
-    S = np.asarray(support, dtype=np.intp)
-    return (Q[np.arange(len(S))[:, None, None], S[:, :, None], S[:, None, :]],
-            np.take_along_axis(q, S, axis=1), c)
 
 
 def solve_fixed_support(handles, vb, Y, current):
@@ -132,39 +94,7 @@ def solve_fixed_support(handles, vb, Y, current):
     -------
     SparseWeights
     """
-    S = current.support
-    N, K = S.shape
-    H = handles.shape[1]
-    Qs, qs, c = support_gram(handles, vb, Y, S)
-    if K == 1:
-        u = np.ones((N, 1))
-    else:
-        u, _, _ = solve_weights_gram(Qs, qs, w0=np.take_along_axis(current.weights, S, axis=1))
-    return SparseWeights(support_weights(S, u, H), S, _energy(Qs, qs, c, u))
-
-
-def _energy(Qs, qs, c, ws):
-    """``w^T Q w - 2 q^T w + c`` over any leading batch shape."""
-    return np.einsum("...h,...hk,...k->...", ws, Qs, ws) - 2 * np.einsum("...h,...h->...", qs, ws) + c
-
-
-def _solve_batch(Q, q, c, S, w0=None):
-    """QP on supports ``S`` (B..., k) of vertices' Gram data broadcast over the batch.
-
-    ``Q`` (N, H, H), ``q`` (N, H), ``c`` (N,); ``S`` (N, M, k) int.
-    Returns weights on the support (N, M, k) and energies (N, M).
-    """
-    N, M, k = S.shape
-    n_idx = np.arange(N)[:, None, None, None]
-    Qs = Q[n_idx, S[..., :, None], S[..., None, :]]  # (N, M, k, k)
-    qs = q[np.arange(N)[:, None, None], S]  # (N, M, k)
-    if k == 1:
-        ws = np.ones((N, M, 1))
-    else:
-        w0f = None if w0 is None else w0.reshape(N * M, k)
-        ws, _, _ = solve_weights_gram(Qs.reshape(N * M, k, k), qs.reshape(N * M, k), w0=w0f)
-        ws = ws.reshape(N, M, k)
-    return ws, _energy(Qs, qs, c[:, None], ws)
+    return solve_on_support(*lbs_grams(handles, vb, Y), current.support, w0=current.weights)
 
 
 def solve_on_support(Q, q, c, support, w0=None):
@@ -178,38 +108,40 @@ def solve_on_support(Q, q, c, support, w0=None):
     support : (N, K) int array
         Distinct handle indices per vertex.
     w0 : (N, H) float array, optional
-        Warm start (its values on the support).
+        Warm start (its values on the support; default uniform).
 
     Returns
     -------
     SparseWeights
     """
     N, H = q.shape
-    support = np.asarray(support, dtype=np.intp)
-    ws0 = None if w0 is None else np.take_along_axis(w0, support, axis=1)[:, None, :]
-    ws, e = _solve_batch(Q, q, c, support[:, None, :], ws0)
-    w = np.zeros((N, H))
-    np.put_along_axis(w, support, ws[:, 0], axis=1)
-    return SparseWeights(w, support, e[:, 0])
+    S = np.ascontiguousarray(support, dtype=np.int64)
+    K = S.shape[1]
+    U = (np.full((N, K), 1.0 / K) if w0 is None
+         else np.take_along_axis(np.asarray(w0, float), S, axis=1))
+    U = np.ascontiguousarray(U)[:, None, :]
+    E = support_qp.solve_supports(*_kernel_inputs(Q, q, c), S[:, None, :], U)
+    return SparseWeights(support_weights(S, U[:, 0], H), S, E[:, 0])
 
 
-def _complement(S, H):
-    """Per row, the handles not in ``S`` (N, k): (N, H - k) int array."""
-    N = S.shape[0]
-    mask = np.ones((N, H), bool)
-    np.put_along_axis(mask, S, False, axis=1)
-    return np.nonzero(mask)[1].reshape(N, -1)
+def _kernel_inputs(Q, q, c):
+    """``Q``, ``q``, ``c`` as the compiled kernels take them: batch-last, contiguous.
+
+    No copy for the views :func:`~hsis_nlp.bilinear.lbs_grams` returns.
+    """
+    return (np.ascontiguousarray(np.moveaxis(np.asarray(Q, dtype=float), 0, -1)),
+            np.ascontiguousarray(np.asarray(q, dtype=float).T),
+            np.ascontiguousarray(c, dtype=float))
 
 
 def removal_scores(Q, q, w):
     """Error each handle would remove from each vertex by a line search towards it.
 
-    Moving weight from ``w`` towards handle ``j``, ``w + t (e_j - w)``, ``t`` in
-    [0, 1], changes the error by ``2 t b_j + t^2 a_j`` with
-    ``b_j = (Q w - q)^T (e_j - w)`` and ``a_j = (e_j - w)^T Q (e_j - w)``;
-    the best step removes ``b_j^2 / a_j`` (``t = -b_j / a_j`` when that is
-    at most 1, else ``-2 b_j - a_j``), or nothing when ``b_j >= 0``. It is a
-    lower bound on what adding ``j`` to the support and re-solving removes.
+    :func:`~hsis_nlp.stages.support_qp.screening_scores` of dense weights:
+    moving weight from ``w`` towards handle ``j``, ``w + t (e_j - w)``, ``t``
+    in [0, 1], removes at best ``b_j^2 / a_j`` (``b_j = (Q w - q)^T (e_j -
+    w)``, ``a_j = (e_j - w)^T Q (e_j - w)``), a lower bound on what adding
+    ``j`` to the support and re-solving removes.
 
     Parameters
     ----------
@@ -223,34 +155,10 @@ def removal_scores(Q, q, w):
     (N, H) float array
         Non-negative.
     """
-    Qw = np.einsum("nhk,nk->nh", Q, w)
-    wQw = np.einsum("nh,nh->n", w, Qw)
-    grad = Qw - q
-    b = grad - np.einsum("nh,nh->n", grad, w)[:, None]
-    a = np.einsum("nhh->nh", Q) - 2 * Qw + wQw[:, None]
-    a = np.maximum(a, 1e-300)
-    t = np.clip(-b / a, 0.0, 1.0)
-    return np.maximum(-(2 * t * b + t * t * a), 0.0)
-
-
-def _add_best(Q, q, c, S, ws, n_exact):
-    """Add to each support the best of its ``n_exact`` best-scored non-members (exact QPs)."""
     N, H = q.shape
-    k = S.shape[1] + 1
-    w = np.zeros((N, H))
-    np.put_along_axis(w, S, ws, axis=1)
-    score = removal_scores(Q, q, w)
-    np.put_along_axis(score, S, -np.inf, axis=1)
-    M = min(int(n_exact), H - k + 1)
-    cand = np.argpartition(-score, M - 1, axis=1)[:, :M] if M < H - k + 1 else _complement(S, H)
-    M = cand.shape[1]
-    Sk = np.concatenate([np.broadcast_to(S[:, None, :], (N, M, k - 1)), cand[..., None]], axis=2)
-    w0 = np.concatenate([np.broadcast_to(ws[:, None, :], (N, M, k - 1)),
-                         np.zeros((N, M, 1))], axis=2)
-    wk, ek = _solve_batch(Q, q, c, Sk, w0)
-    best = np.argmin(ek, axis=1)
-    rows = np.arange(N)
-    return Sk[rows, best], wk[rows, best], ek[rows, best]
+    Q, q, _ = _kernel_inputs(Q, q, np.zeros(N))
+    S = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.int64), (N, H)))
+    return support_qp.screening_scores(Q, q, S, np.ascontiguousarray(w, dtype=float))
 
 
 def greedy_supports(Q, q, c, K, n_exact=2):
@@ -275,23 +183,17 @@ def greedy_supports(Q, q, c, K, n_exact=2):
     """
     N, H = q.shape
     K = min(int(K), H)
-    # best single handle: e_i(e_j) = Q_jj - 2 q_j + c
-    e1 = np.einsum("nhh->nh", Q) - 2 * q + c[:, None]
-    S = np.argmin(e1, axis=1)[:, None]
-    ws = np.ones((N, 1))
-    for _ in range(2, K + 1):
-        S, ws, _ = _add_best(Q, q, c, S, ws, n_exact)
-    w = np.zeros((N, H))
-    np.put_along_axis(w, S, ws, axis=1)
-    return SparseWeights(w, S, _energy(Q, q, c, w))
+    S, U, E = support_qp.greedy(*_kernel_inputs(Q, q, c), K, int(n_exact))
+    return SparseWeights(support_weights(S, U, H), S, E)
 
 
 def swap_supports(Q, q, c, current, n_exact=2):
     """One add-drop move per vertex: add the best non-member, drop the weakest member.
 
-    The support of K + 1 handles (:func:`_add_best`) is solved, the member
-    with the least weight is dropped and the K-support QP re-solved; a vertex
-    takes the new support only if its error is lower.
+    The support of K + 1 handles is solved (the best of the ``n_exact``
+    best-screened non-members), the member with the least weight is
+    dropped and the K-support QP re-solved; a vertex takes the new support
+    only if its error is lower.
 
     Parameters
     ----------
@@ -307,20 +209,13 @@ def swap_supports(Q, q, c, current, n_exact=2):
         Error per vertex no larger than ``current``'s.
     """
     N, H = q.shape
-    S = current.support
-    K = S.shape[1]
-    if K >= H:
+    S = np.array(current.support, dtype=np.int64)
+    if S.shape[1] >= H:
         return current
-    ws = np.take_along_axis(current.weights, S, axis=1)
-    S1, w1, _ = _add_best(Q, q, c, S, ws, n_exact)
-    drop = np.argmin(w1, axis=1)
-    keep = np.ones(S1.shape, bool)
-    keep[np.arange(N), drop] = False
-    S2 = S1[keep].reshape(N, K)
-    w2 = w1[keep].reshape(N, K)
-    w2 = np.where(w2.sum(axis=1, keepdims=True) > 0, w2, 1.0 / K)
-    cand = solve_on_support(Q, q, c, S2, w0=support_weights(S2, w2, H))
-    return _best_of(current, cand)
+    U = np.ascontiguousarray(np.take_along_axis(current.weights, S, axis=1), dtype=float)
+    E = np.array(current.energy, dtype=float)
+    support_qp.swap(*_kernel_inputs(Q, q, c), S, U, E, int(n_exact))
+    return SparseWeights(support_weights(S, U, H), S, E)
 
 
 def drop_one(Q, q, c, current):
@@ -347,15 +242,16 @@ def drop_one(Q, q, c, current):
     if k < 2:
         raise ProblemError("sparse weights: cannot shrink a support of one handle")
     keep = ~np.eye(k, dtype=bool)  # row a: every member but a
-    Sc = np.broadcast_to(S[:, None, :], (N, k, k))[:, keep].reshape(N, k, k - 1)
+    Sc = np.ascontiguousarray(
+        np.broadcast_to(S[:, None, :], (N, k, k))[:, keep].reshape(N, k, k - 1), dtype=np.int64)
     ws = np.take_along_axis(current.weights, S, axis=1)
-    w0 = np.broadcast_to(ws[:, None, :], (N, k, k))[:, keep].reshape(N, k, k - 1)
-    w0 = np.where(w0.sum(axis=2, keepdims=True) > 0, w0, 1.0 / (k - 1))
-    wc, ec = _solve_batch(Q, q, c, Sc, w0)
-    best = np.argmin(ec, axis=1)
+    U = np.broadcast_to(ws[:, None, :], (N, k, k))[:, keep].reshape(N, k, k - 1)
+    U = np.ascontiguousarray(np.where(U.sum(axis=2, keepdims=True) > 0, U, 1.0 / (k - 1)))
+    E = support_qp.solve_supports(*_kernel_inputs(Q, q, c), Sc, U)
+    best = np.argmin(E, axis=1)
     rows = np.arange(N)
-    S2, w2 = Sc[rows, best], wc[rows, best]
-    return SparseWeights(support_weights(S2, w2, H), S2, ec[rows, best])
+    S2, w2 = Sc[rows, best], U[rows, best]
+    return SparseWeights(support_weights(S2, w2, H), S2, E[rows, best])
 
 
 def _best_of(a, b):
@@ -374,7 +270,7 @@ def sparse_weights(Q, q, c, K, current=None, greedy=True, swaps=1, n_exact=2):
     Q : (N, H, H) float array
     q : (N, H) float array
     c : (N,) float array
-        Normal equations (:func:`gram`).
+        Normal equations (:func:`handle_gram`).
     K : int
         At most this many non-zero weights per vertex.
     current : SparseWeights, optional
