@@ -672,6 +672,11 @@ def _print_result(problem, result, ref, out):
     w(f"problem      {problem.source or problem.name}\n")
     w(f"             {problem.describe()}\n")
     w(f"solver       {result.solver}\n")
+    if result.recommended_options:
+        from .compare import format_options
+
+        w(f"recommended  {format_options(result.recommended_options)} (the problem's; "
+          "--option KEY=VALUE overrides)\n")
     w(f"status       {result.status.value}   (native: {result.native_status})\n")
     if result.message and result.message != str(result.native_status):
         w(f"message      {result.message}\n")

@@ -218,6 +218,8 @@ def run_one(problem, solver, options=None, label=None):
         "history": [(float(t), float(f)) for t, f in res.history],
         "constrained": problem.m > 0,
         "options": res.summary()["options"],
+        # options the problem recommended and the row's own options did not set
+        "recommended_options": dict(res.recommended_options),
     })
     return row
 
@@ -383,6 +385,14 @@ def markdown_table(rows):
         for r in notes:
             msg = re.sub(r"\s+", " ", str(r["message"]))
             lines.append(f"- {r['problem']} / {r['solver']}: {r['status']}: {msg}")
+    recommended = [r for r in rows if r.get("recommended_options")]
+    if recommended:
+        lines += ["", "Options the problem recommends, applied where the row did not set them "
+                  "(give the option to override, e.g. `ipopt[hessian_approximation=exact]`):",
+                  ""]
+        for r in recommended:
+            lines.append(f"- {r['problem']} / {r['solver']}: "
+                         f"{format_options(r['recommended_options'])}")
     warned = [r for r in rows if r.get("warnings")]
     if warned:
         lines += ["", "Warnings:", ""]
@@ -393,9 +403,14 @@ def markdown_table(rows):
     return "\n".join(lines) + "\n"
 
 
+def format_options(options):
+    """``{"a": 1, "b": "x"}`` -> ``"a=1, b=x"`` (for tables and printed results)."""
+    return ", ".join(f"{k}={v}" for k, v in (options or {}).items())
+
+
 def write_csv(rows, path):
     """Write the table as CSV (the :data:`COLUMNS` plus stage, reference, tolerance, message,
-    and the warnings shown during each solve).
+    the warnings shown during each solve and the problem's recommended options applied).
 
     Parameters
     ----------
@@ -404,11 +419,14 @@ def write_csv(rows, path):
         Written atomically.
     """
     keys = [k for k, _ in COLUMNS] + ["better", "stage", "reference", "reference_tolerance",
-                                      "build_seconds", "native_status", "message", "warnings"]
+                                      "build_seconds", "native_status", "message", "warnings",
+                                      "recommended_options"]
 
     def cell(v):
         if v is None:
             return ""
+        if isinstance(v, dict):
+            return format_options(v)
         return "; ".join(map(str, v)) if isinstance(v, list) else v
 
     with atomic_open(path, "w") as fh:

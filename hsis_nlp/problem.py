@@ -137,6 +137,15 @@ class Problem:
     structure : BilinearLSQ or MvesPairs, optional
         The problem's special form, for the back-ends that use one (each
         back-end's ``accepts(problem)`` says which it needs).
+    recommended_options : dict of str to dict, optional
+        Options this problem recommends to back-ends, by back-end name (or
+        full solver name, ``"nlopt:LD_SLSQP"``): ``{"ipopt":
+        {"hessian_approximation": "limited-memory"}}``.
+        :func:`hsis_nlp.backends.solve` applies them under the caller's own
+        options (an option the caller sets wins) and records the ones it
+        applied in ``Result.recommended_options``. Set by the stage builder
+        (so a problem file written before this existed, rebuilt by it, gets
+        them too); default none.
     callbacks : list
         Python objects the expressions call (CasADi Callbacks), kept alive
         with the problem.
@@ -176,9 +185,12 @@ class Problem:
     source: str = None
     solver_cache: dict = field(default_factory=dict)
     evaluation: dict = None
+    recommended_options: dict = None
 
     def __post_init__(self):
         sym = type(self.x)
+        self.recommended_options = check_recommended(self.recommended_options or {},
+                                                     "Problem.recommended_options")
         if self.p is None:
             self.p = sym.sym("p", 0, 1)
             self.p_value = np.zeros(0)
@@ -322,6 +334,30 @@ class Problem:
             f"{self.stage} problem {self.name}: {self.n} variables, {self.m} constraints "
             f"({self.n_equalities} equalities)"
         )
+
+
+def check_recommended(options, where):
+    """``options`` checked as ``{solver name: {option: number, string or bool}}`` (a copy).
+
+    Raises
+    ------
+    ProblemError
+        Naming ``where``, the entry and what was found.
+    """
+    if not isinstance(options, dict):
+        raise ProblemError(f"{where}: expected an object of solver name -> options, got "
+                           f"{options!r:.80}")
+    out = {}
+    for solver, opts in options.items():
+        if not isinstance(solver, str) or not isinstance(opts, dict):
+            raise ProblemError(f"{where}: entry {solver!r} must map a solver name to an "
+                               f"object of options, got {opts!r:.80}")
+        for key, value in opts.items():
+            if not isinstance(key, str) or not isinstance(value, (str, int, float, bool)):
+                raise ProblemError(f"{where}: option {key!r} of {solver!r} must be a number, "
+                                   f"a string or a boolean, got {value!r:.80}")
+        out[solver] = dict(opts)
+    return out
 
 
 def _vec(v, n, name, default):

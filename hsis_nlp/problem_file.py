@@ -17,10 +17,17 @@ never unpickled. The manifest::
       "arrays": {"inputs.rest": {"shape": [N, 3], "dtype": "float64",
                                  "sha256": "..."}, ..., "x0": {...}},
       "size": {"n": ..., "m": ..., "equalities": ...},
+      "recommended_options": {"ipopt": {"hessian_approximation": "limited-memory"}},
       "reference": {"objective": f, "objective_tol": t,
                     "e_rms": e, "e_rms_tol": te, "solver": "...", "status": "..."},
       "provenance": {"created": "...", "hsis_nlp": "...", ...}
     }
+
+``recommended_options`` are the back-end options the problem recommends
+(``problem.recommended_options``; applied by ``hsis solve``, ``hsis compare``
+and :func:`hsis_nlp.backends.solve` unless the user sets them). A manifest
+written before they were declared has none: the rebuilt problem then keeps
+what its stage's builder recommends for it (the closest flat: by its size).
 
 The checksum of an array is the SHA-256 of ``"<dtype>|<shape>|"`` followed
 by its C-ordered bytes (:func:`array_sha256`). NPZ files are read with
@@ -48,6 +55,7 @@ from .errors import HsisError, ProblemError
 from .jsonable import NotJSON, jsonable
 from .normalised import normalise_animation
 from .output import atomic_open, cache_folder, check_folder
+from .problem import check_recommended
 from .versions import versions
 
 #: the manifest format this module writes (and the only one it reads)
@@ -268,6 +276,8 @@ def save_problem(path, problem, reference=None, provenance=None):
             for k, a in arrays.items()
         },
         "size": {"n": problem.n, "m": problem.m, "equalities": problem.n_equalities},
+        "recommended_options": _jsonable(problem.recommended_options or {},
+                                         "problem.recommended_options"),
         "reference": _jsonable(reference, "reference"),
         "provenance": _jsonable(prov, "provenance"),
     }
@@ -351,6 +361,12 @@ def _check_fields(m, manifest_path):
     for k, v in (m.get("size") or {}).items():
         if isinstance(v, bool) or not isinstance(v, int):
             bad(f"size {k!r}", "an integer", v)
+    if "recommended_options" in m:
+        try:
+            check_recommended(m["recommended_options"], "recommended_options")
+        except ProblemError as exc:
+            bad("'recommended_options'", f"solver name -> options ({exc})",
+                m["recommended_options"])
     ref = m.get("reference")
     if ref is not None:
         if not isinstance(ref, dict):
@@ -513,6 +529,10 @@ def load_problem(path, cache=None):
     problem.x0 = np.asarray(x0, dtype=float).ravel().copy()
     if m.get("name"):
         problem.name = m["name"]
+    if "recommended_options" in m:
+        # the file's declaration; a file without one keeps the builder's (stage, size)
+        problem.recommended_options = check_recommended(m["recommended_options"],
+                                                        "recommended_options")
     problem.manifest = m
     problem.reference = m.get("reference")
     problem.source = str(manifest_path)

@@ -65,6 +65,10 @@ class Result:
         The back-end's own stationarity measure at ``x`` where it has one
         (the ``varpro`` back-end: the relative decrease one more ALS
         half-step would give); None otherwise.
+    recommended_options : dict
+        The options the problem recommended that were applied because the
+        caller did not set them (:func:`hsis_nlp.backends.solve`; also in
+        ``options``).
     """
 
     x: np.ndarray
@@ -83,6 +87,7 @@ class Result:
     history: list = field(default_factory=list)
     multipliers: dict = field(default_factory=dict)
     optimality: float = None
+    recommended_options: dict = field(default_factory=dict)
 
     @classmethod
     def at(cls, problem, x, status, solver, **fields):
@@ -124,6 +129,7 @@ class Result:
             "seconds": float(self.seconds),
             "build_seconds": float(self.build_seconds),
             "options": jsonable(self.options),
+            "recommended_options": jsonable(self.recommended_options),
             **({} if self.optimality is None else {"optimality": float(self.optimality)}),
         }
 

@@ -164,3 +164,17 @@ def test_sigint_during_hsis_compare(tmp_path):
     _assert_interrupted(code, err, delay)
     assert "nlopt" not in err.split("SOLVING ipopt")[1]  # no later solve started
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_sigint_during_an_exact_hessian_build_that_was_announced(tmp_path):
+    # the user's own exact Hessian on a flat whose build is slow (creature-h5-flat: about
+    # 10 s of native CasADi code before IPOPT starts): a warning first, and Ctrl-C still
+    # stops it at once
+    out = tmp_path / "result.json"
+    code, err, delay = _interrupt(
+        ["solve", str(PROBLEMS / "creature-h5-flat.json"), "--solver", "ipopt", "--option",
+         "hessian_approximation=exact", "--out", str(out)], "ipopt")
+    _assert_interrupted(code, err, delay)
+    assert "hsis: warning: closest flat: building CasADi's exact Hessian" in err
+    assert not out.exists() and list(tmp_path.iterdir()) == []

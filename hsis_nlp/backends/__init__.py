@@ -86,7 +86,36 @@ def check_options(solver, options):
     return get_backend(base).check_options(options, algo)
 
 
-def solve(problem, solver="ipopt", options=None, x0=None, **warm):
+def recommended_options(problem, solver, options=None):
+    """The options ``problem`` recommends to ``solver`` that ``options`` does not set.
+
+    A problem declares them in ``problem.recommended_options`` (by back-end
+    name, then by full solver name: ``"nlopt"``, then ``"nlopt:LD_SLSQP"``);
+    a closest flat whose exact Hessian is slow to build recommends IPOPT's
+    ``hessian_approximation=limited-memory``.
+
+    Parameters
+    ----------
+    problem : Problem
+    solver : str
+        ``"ipopt"``, ``"nlopt:LD_SLSQP"`` ...
+    options : dict, optional
+        The caller's options: every key set there is left out (the caller wins).
+
+    Returns
+    -------
+    dict
+    """
+    base, algo = parse_solver(solver)
+    declared = getattr(problem, "recommended_options", None) or {}
+    out = {}
+    for key in dict.fromkeys([base, f"{base}:{algo}" if algo else base]):
+        out.update(declared.get(key) or {})
+    given = options or {}
+    return {k: v for k, v in out.items() if k not in given}
+
+
+def solve(problem, solver="ipopt", options=None, x0=None, recommended=True, **warm):
     """Solve ``problem`` with the named back-end.
 
     Parameters
@@ -98,6 +127,11 @@ def solve(problem, solver="ipopt", options=None, x0=None, **warm):
         Back-end options.
     x0 : (n,) float array, optional
         Initial point (default ``problem.x0``).
+    recommended : bool
+        Apply the options the problem recommends to this solver
+        (:func:`recommended_options`) under ``options``: an option given in
+        ``options`` always wins. The ones applied are in the Result's
+        ``recommended_options`` (and in its ``options``).
     **warm
         Back-end specific warm-start data (IPOPT: ``lam_g0``, ``lam_x0``).
 
@@ -106,5 +140,9 @@ def solve(problem, solver="ipopt", options=None, x0=None, **warm):
     Result
     """
     base, algo = parse_solver(solver)
-    return get_backend(base).solve(problem, options=dict(options or {}), x0=x0, algorithm=algo,
-                                   **warm)
+    options = dict(options or {})
+    applied = recommended_options(problem, solver, options) if recommended else {}
+    result = get_backend(base).solve(problem, options={**applied, **options}, x0=x0,
+                                     algorithm=algo, **warm)
+    result.recommended_options = dict(applied)
+    return result

@@ -192,11 +192,11 @@ def build(problem, options=None):
         plugin.setdefault("print_time", False)
         plugin.setdefault("error_on_fail", False)
         plugin["ipopt"] = ipopt_opts
+        t = time.perf_counter()  # the problem's own exact Hessian is part of the build
         if ipopt_opts.get("hessian_approximation", "exact") == "exact":
             hess_lag = problem.hessian_of_lagrangian()
             if hess_lag is not None:
                 plugin["hess_lag"] = hess_lag
-        t = time.perf_counter()
         try:
             cache[key] = ca.nlpsol("ipopt_" + problem.stage, "ipopt", problem.nlp(), plugin)
         except RuntimeError as exc:

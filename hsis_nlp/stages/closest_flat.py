@@ -279,6 +279,93 @@ def flat_objective(w, vb, Y, n_handles, ridge, parallel="serial", compile=True):
     return mapped(GT, ca.DM(Y.T)), info
 
 
+#: estimated seconds of the exact-Hessian build (:func:`exact_hessian_seconds`) from which
+#: the problem recommends IPOPT's limited-memory Hessian, and an exact one asked for
+#: anyway is announced by a warning (TUNING.md)
+EXACT_HESSIAN_SLOW_SECONDS = 5.0
+#: coefficients of :func:`exact_hessian_seconds`, fitted to benchmarks/flat_exact_hessian.py
+#: (results/flat-exact-hessian.md; TUNING.md)
+EXACT_HESSIAN_COST = (1.7e-7, 6.0e-7)
+
+
+def exact_hessian_seconds(n, n_vertices):
+    r"""A rough estimate of the seconds CasADi takes to build the flat's exact Hessian.
+
+    .. math:: t \approx a\, n^3 + b\, n^2 N
+
+    with ``(a, b)`` = :data:`EXACT_HESSIAN_COST`, a fit of the build times
+    measured on synthetic flats (``benchmarks/flat_exact_hessian.py``): the
+    cost grows faster than ``n^2`` with the variables and about linearly
+    with the vertex count ``N``.
+
+    Parameters
+    ----------
+    n : int
+        Variables of the problem.
+    n_vertices : int
+        N.
+
+    Returns
+    -------
+    float
+    """
+    a, b = EXACT_HESSIAN_COST
+    return a * float(n) ** 3 + b * float(n) ** 2 * float(n_vertices)
+
+
+def recommended_options(n, n_vertices):
+    """The back-end options a closest-flat problem of this size recommends.
+
+    IPOPT's ``hessian_approximation=limited-memory`` where CasADi's exact
+    Hessian would be slow to build (:func:`exact_hessian_seconds` at least
+    :data:`EXACT_HESSIAN_SLOW_SECONDS`); below that, nothing: IPOPT's exact
+    Hessian then costs little to build and converges in far fewer
+    iterations than its limited-memory one (TUNING.md).
+
+    Parameters
+    ----------
+    n : int
+        Variables of the problem.
+    n_vertices : int
+        N.
+
+    Returns
+    -------
+    dict
+        ``{"ipopt": {"hessian_approximation": "limited-memory"}}`` or ``{}``.
+    """
+    if exact_hessian_seconds(n, n_vertices) >= EXACT_HESSIAN_SLOW_SECONDS:
+        return {"ipopt": {"hessian_approximation": "limited-memory"}}
+    return {}
+
+
+def warn_slow_exact_hessian(n, n_vertices):
+    """Warn, before the build starts, when the exact Hessian of this flat is slow to build.
+
+    The build is native CasADi code before IPOPT's first iteration: IPOPT's
+    ``max_wall_time`` (``--time-limit``) does not bound it; Ctrl-C stops it.
+    """
+    import warnings
+
+    est = exact_hessian_seconds(n, n_vertices)
+    if est < EXACT_HESSIAN_SLOW_SECONDS:
+        return
+    warnings.warn(
+        f"closest flat: building CasADi's exact Hessian of this problem ({n} variables, "
+        f"{n_vertices} vertices) takes about {_duration(est)} (estimated), before IPOPT "
+        "starts and not bounded by its time limit (max_wall_time, --time-limit); Ctrl-C "
+        "stops it. hessian_approximation=limited-memory, the option this problem recommends, "
+        "needs no Hessian", stacklevel=3)
+
+
+def _duration(seconds):
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} minutes"
+    return f"{seconds / 3600:.0f} hours"
+
+
 def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="serial",
                          compile=True):
     """Build the closest-flat NLP.
@@ -310,6 +397,10 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
         evaluator) and ``energy``. ``problem.structure`` is its
         :class:`~hsis_nlp.problem.BilinearLSQ` form (the alternating
         back-end's), whose ``to_W`` converts a point to ``[p, B]``.
+        ``recommended_options`` (:func:`recommended_options`) give IPOPT a
+        limited-memory Hessian where the exact one is slow to build; an
+        exact Hessian is CasADi's own, built on first use, with a warning
+        first where that is slow (:func:`warn_slow_exact_hessian`).
     """
     rest = np.asarray(rest, dtype=float)
     poses = np.asarray(poses, dtype=float)
@@ -337,6 +428,7 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
     def hess_lag():
         # CasADi's own Hessian of the plain expression of the same term (the compiled
         # objective has first derivatives only); IPOPT asks for it with an exact Hessian
+        warn_slow_exact_hessian(chart.n, N)
         fp, _ = flat_objective(ca.vec(chart.to_W_symbolic(x)), vb, Y, H, ridge, parallel,
                                compile=False)
         lam_f, lam_g, p = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", 0), ca.MX.sym("p", 0)
@@ -375,6 +467,7 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
         numeric_f=lambda xv: _energy(chart.to_W(xv), vb, Y, ridge),
         hess_lag=hess_lag,
         structure=BilinearLSQ(vb=vb, Y=Y, n_handles=H, chart=chart),
+        recommended_options=recommended_options(chart.n, N),
     )
     return prob
 
