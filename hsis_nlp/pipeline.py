@@ -25,6 +25,7 @@ the function and put it in :data:`STAGES` (and a field in
 
 import dataclasses
 import difflib
+import threading
 import time
 from dataclasses import dataclass
 
@@ -93,7 +94,9 @@ STATIC_MOTION = 1e-9
 REFINE_TOL = 1e-3
 #: stopping rule of the K-sparse / rigid alternation (stages/shippable.py)
 SHIPPABLE_TOL = 1e-4
-SHIPPABLE_MAX_ITER = 30
+#: its iterations on every vertex, by handle kind (``shippable_max_iter=None``): rigid rigs
+#: have a time target (Dem Bones'), affine ones gain from more (see TUNING.md)
+SHIPPABLE_MAX_ITER = {"affine": 60, "rigid": 30}
 #: warm-up iterations on a quarter of the vertices first: a lower E_RMS in less time than
 #: as many iterations on every vertex (see TUNING.md)
 SHIPPABLE_WARMUP_ITER = 40
@@ -179,7 +182,7 @@ class SkinOptions:
     max_influences: int = None
     rigid: bool = False
     shippable_tol: float = SHIPPABLE_TOL
-    shippable_max_iter: int = SHIPPABLE_MAX_ITER
+    shippable_max_iter: int = None
     shippable_warmup_iter: int = SHIPPABLE_WARMUP_ITER
 
 
@@ -526,9 +529,12 @@ def shippable_stage(values, options, log):
     K = H if options.max_influences is None else min(int(options.max_influences), H)
     kind = "rigid" if options.rigid else "affine"
     log.say("shippable", f"at most {K} influences, {kind} handles")
+    _load_kernels(log)
+    max_iter = options.shippable_max_iter
     res = shippable_rig(
         inp.vb, inp.Y, fit.X, fit.w, K, rigid=options.rigid, tol=options.shippable_tol,
-        max_iter=options.shippable_max_iter, warmup_iter=options.shippable_warmup_iter,
+        max_iter=SHIPPABLE_MAX_ITER[kind] if max_iter is None else max_iter,
+        warmup_iter=options.shippable_warmup_iter,
         progress=lambda it, E: log.say("shippable", f"iteration {it}: E_RMS ~ "
                                        f"{inp.e_rms(E):.4f}") if it % 5 == 0 else None)
 
@@ -544,6 +550,7 @@ def shippable_stage(values, options, log):
         log.keep_problem(handles_problem)
     return LbsFit(res.handles, res.weights), {
         "max_influences": K, "handles": kind, "iterations": len(res.history) - 1,
+        "max_iter": SHIPPABLE_MAX_ITER[kind] if max_iter is None else max_iter,
         "initial_energy": res.history[0], "energy": res.history[-1],
         "e_rms_history": [float(inp.e_rms(E)) for E in res.history]}
 
@@ -719,8 +726,9 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         rigid : bool
             Handles that are a rotation (det +1) and a translation per pose
             (SSDR's Procrustes update, alternated with the weights).
-        shippable_tol, shippable_max_iter : float, int
-            Stopping rule of that alternation (iterations on every vertex).
+        shippable_tol, shippable_max_iter : float, int or None
+            Stopping rule of that alternation (iterations on every vertex;
+            None: :data:`SHIPPABLE_MAX_ITER` of the handle kind).
         shippable_warmup_iter : int
             Its iterations on a random quarter of the vertices first.
 
@@ -773,6 +781,22 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         if isinstance(report.get("summary"), dict):
             report["summary"]["warnings"] = list(report["warnings"])
         return rig, report
+
+
+def _load_kernels(log):
+    """Load (or, the first time, compile) the K-sparse stage's numba kernels, saying so
+    when that takes more than a moment (a compile takes about a minute)."""
+    from .stages.support_qp import warm
+
+    timer = threading.Timer(2.0, log.say, ("shippable", "numba is compiling the K-sparse "
+                                           "kernels (once after an install or upgrade; "
+                                           "cached beside hsis_nlp/stages/support_qp.py)"))
+    timer.daemon = True
+    timer.start()
+    try:
+        warm()
+    finally:
+        timer.cancel()
 
 
 def _skin_auto(rest, faces, poses, target, progress, problems_out, blas_threads, **options):

@@ -153,3 +153,21 @@ def test_problem_refuses_bad_supports():
         sparse_weights_problem(rest, poses, X, np.tile([0, 7], (10, 1)))
     with pytest.raises(ProblemError, match="int array"):
         sparse_weights_problem(rest, poses, X, np.zeros((10, 2)))
+
+
+def test_warm_compiles_the_signatures_the_stage_uses():
+    from hsis_nlp.stages import support_qp
+    from hsis_nlp.stages.shippable import shippable_rig
+
+    support_qp.warm()
+    kernels = [support_qp.solve_supports, support_qp.screening_scores, support_qp.greedy,
+               support_qp.swap]
+    before = [list(k.signatures) for k in kernels]
+    assert all(before)
+    rest, poses, X, vb, Y = _random_rig(N=600, P=3, H=6, seed=9)
+    dense = solve_on_support(*handle_gram(X, vb, Y), np.tile(np.arange(6), (600, 1)))
+    for rigid in (False, True):
+        shippable_rig(vb, Y, X, dense.weights, 3, rigid=rigid, max_iter=3, warmup_iter=2)
+    removal_scores(*handle_gram(X, vb, Y)[:2], dense.weights)
+    # the stage's calls found the warmed code: no second specialisation was compiled
+    assert [list(k.signatures) for k in kernels] == before

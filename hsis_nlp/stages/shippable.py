@@ -5,9 +5,10 @@ Starting from the dense HSIS rig ``(X, W)`` the alternation
 1. start: an affine (least squares) or rigid (:func:`region_rigid_fit`)
    fit per region and pose, region = each vertex's dominant dense handle;
 2. weights: :func:`sparse_weights` (supports by the error each candidate
-   handle removes: greedy at the start, add-drop swaps every ``swap_every``
-   iterations, the previous support kept where nothing does better; the
-   weights on the fixed supports in between);
+   handle removes: greedy at the start; every ``swap_every`` iterations an
+   add-drop swap, and at every :data:`GREEDY_EVERY`-th of those a greedy
+   selection anew, the previous support kept where nothing does better;
+   the weights on the fixed supports in between);
 3. handles: least squares for fixed weights (affine,
    :func:`handles_given_coefficients`) or SSDR's weighted Procrustes sweep
    (rigid, :func:`rigid_handles`);
@@ -28,9 +29,13 @@ from ..errors import HsisError
 from .rigid_handles import nearest_rotations, region_rigid_fit, rigid_handles
 from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
 
-#: support re-choice (swaps) every this many iterations: as good as every iteration, at a
-#: third of the cost (see TUNING.md)
-SWAP_EVERY = 5
+#: support re-choice (greedy anew and a swap) every this many iterations (see TUNING.md)
+SWAP_EVERY = 2
+#: candidates per support step solved exactly after screening, and add-drop swaps per
+#: re-choice (:func:`~hsis_nlp.stages.sparse_weights.sparse_weights`)
+N_EXACT, SWAPS = 2, 1
+#: greedy selection anew at every this many re-choices (the others only swap)
+GREEDY_EVERY = 2
 #: smallest vertex subset of a warm-up
 MIN_WARMUP_VERTICES = 500
 #: Procrustes passes over the rigid handles per iteration (each pass costs O(H^2 P), after
@@ -155,7 +160,7 @@ def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress
     alternating flat back-end's).
     """
     t0 = time.perf_counter()
-    sw = sparse_weights(*handle_gram(X, vb, Y), K, swaps=1)
+    sw = sparse_weights(*handle_gram(X, vb, Y), K, swaps=SWAPS, n_exact=N_EXACT)
     E = float(sw.energy.sum())
     hist = [E]
     alpha = ALPHA_START
@@ -167,7 +172,9 @@ def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress
         else:
             Xn = handles_given_coefficients(sw.weights, vb, Y)
         if (it - 1) % swap_every == 0:
-            swn = sparse_weights(*handle_gram(Xn, vb, Y), K, current=sw, greedy=True, swaps=1)
+            greedy = ((it - 1) // swap_every) % GREEDY_EVERY == 0
+            swn = sparse_weights(*handle_gram(Xn, vb, Y), K, current=sw, greedy=greedy,
+                                  swaps=SWAPS, n_exact=N_EXACT)
         else:
             swn = solve_fixed_support(Xn, vb, Y, sw)
         En = float(swn.energy.sum())

@@ -23,12 +23,20 @@ compiled code beside this file (or in ``NUMBA_CACHE_DIR``).
 """
 
 import numpy as np
-from numba import njit
+import numba
+from numba import njit, prange
 
 #: relative ridge on the free block (as Stage 4's batched solver)
 RIDGE = 1e-13
 #: relative tolerance on the KKT multipliers
 TOL = 1e-12
+# numba's own thread pool: always available, no TBB or OpenMP library needed (a TBB too old
+# for numba would otherwise print a warning on every run); the kernels never nest
+numba.config.THREADING_LAYER = "workqueue"
+
+#: the vertex loops run in this many chunks over numba's threads (each chunk with its own
+#: work arrays)
+CHUNKS = 64
 
 
 @njit(cache=True)
@@ -167,7 +175,7 @@ def _qp(Q, q, c, S, k, u, A, B, free):
     return e
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def solve_supports(QT, qT, c, S, U):
     """QPs on the supports ``S`` (N, M, k) from ``U`` (N, M, k, overwritten); errors (N, M).
 
@@ -188,13 +196,15 @@ def solve_supports(QT, qT, c, S, U):
         ``e_i`` of each solution.
     """
     N, M, k = S.shape
-    A = np.empty((k, k))
-    B = np.empty((2, k))
-    free = np.empty(k, np.bool_)
     E = np.empty((N, M))
-    for i in range(N):
-        for m in range(M):
-            E[i, m] = _qp(QT[:, :, i], qT[:, i], c[i], S[i, m], k, U[i, m], A, B, free)
+    nb = min(N, CHUNKS)
+    for b in prange(nb):
+        A = np.empty((k, k))
+        B = np.empty((2, k))
+        free = np.empty(k, np.bool_)
+        for i in range(b * N // nb, (b + 1) * N // nb):
+            for m in range(M):
+                E[i, m] = _qp(QT[:, :, i], qT[:, i], c[i], S[i, m], k, U[i, m], A, B, free)
     return E
 
 
@@ -298,7 +308,7 @@ def _add_best(Q, q, c, S, u, k, n_exact, score, member, order, Sk, uk, ub, A, B,
     return best
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def greedy(QT, qT, c, K, n_exact):
     """Forward selection: from the best single handle, add the one whose QP removes most.
 
@@ -326,32 +336,34 @@ def greedy(QT, qT, c, K, n_exact):
     S = np.empty((N, K), np.int64)
     U = np.zeros((N, K))
     E = np.empty(N)
-    score = np.empty(H)
-    member = np.empty(H, np.bool_)
-    order = np.empty(H, np.int64)
-    Sk = np.empty(K + 1, np.int64)
-    uk = np.empty(K + 1)
-    ub = np.empty(K + 1)
-    A = np.empty((K + 1, K + 1))
-    B = np.empty((2, K + 1))
-    free = np.empty(K + 1, np.bool_)
-    for i in range(N):
-        jb = 0
-        eb = np.inf
-        for h in range(H):
-            e1 = QT[h, h, i] - 2.0 * qT[h, i] + c[i]
-            if e1 < eb:
-                eb, jb = e1, h
-        S[i, 0] = jb
-        U[i, 0] = 1.0
-        for k in range(1, K):
-            eb = _add_best(QT[:, :, i], qT[:, i], c[i], S[i], U[i], k, n_exact, score, member, order,
-                           Sk, uk, ub, A, B, free)
-        E[i] = eb
+    nb = min(N, CHUNKS)
+    for b in prange(nb):
+        score = np.empty(H)
+        member = np.empty(H, np.bool_)
+        order = np.empty(H, np.int64)
+        Sk = np.empty(K + 1, np.int64)
+        uk = np.empty(K + 1)
+        ub = np.empty(K + 1)
+        A = np.empty((K + 1, K + 1))
+        B = np.empty((2, K + 1))
+        free = np.empty(K + 1, np.bool_)
+        for i in range(b * N // nb, (b + 1) * N // nb):
+            jb = 0
+            eb = np.inf
+            for h in range(H):
+                e1 = QT[h, h, i] - 2.0 * qT[h, i] + c[i]
+                if e1 < eb:
+                    eb, jb = e1, h
+            S[i, 0] = jb
+            U[i, 0] = 1.0
+            for k in range(1, K):
+                eb = _add_best(QT[:, :, i], qT[:, i], c[i], S[i], U[i], k, n_exact, score,
+                               member, order, Sk, uk, ub, A, B, free)
+            E[i] = eb
     return S, U, E
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def swap(QT, qT, c, S, U, E, n_exact):
     """One add-drop move per vertex, kept where it lowers the error (in place).
 
@@ -378,46 +390,67 @@ def swap(QT, qT, c, S, U, E, n_exact):
     K = S.shape[1]
     if K >= H:
         return 0
-    score = np.empty(H)
-    member = np.empty(H, np.bool_)
-    order = np.empty(H, np.int64)
-    S1 = np.empty(K + 1, np.int64)
-    u1 = np.empty(K + 1)
-    Sk = np.empty(K + 1, np.int64)
-    uk = np.empty(K + 1)
-    ub = np.empty(K + 1)
-    A = np.empty((K + 1, K + 1))
-    B = np.empty((2, K + 1))
-    free = np.empty(K + 1, np.bool_)
-    S2 = np.empty(K, np.int64)
-    u2 = np.empty(K)
-    changed = 0
-    for i in range(N):
-        for r in range(K):
-            S1[r] = S[i, r]
-            u1[r] = U[i, r]
-        _add_best(QT[:, :, i], qT[:, i], c[i], S1, u1, K, n_exact, score, member, order, Sk, uk, ub,
-                  A, B, free)
-        drop = 0
-        for r in range(1, K + 1):
-            if u1[r] < u1[drop]:
-                drop = r
-        m = 0
-        tot = 0.0
-        for r in range(K + 1):
-            if r != drop:
-                S2[m] = S1[r]
-                u2[m] = u1[r]
-                tot += u1[r]
-                m += 1
-        if not tot > 0.0:
+    nb = min(N, CHUNKS)
+    changed = np.zeros(nb, np.int64)
+    for b in prange(nb):
+        score = np.empty(H)
+        member = np.empty(H, np.bool_)
+        order = np.empty(H, np.int64)
+        S1 = np.empty(K + 1, np.int64)
+        u1 = np.empty(K + 1)
+        Sk = np.empty(K + 1, np.int64)
+        uk = np.empty(K + 1)
+        ub = np.empty(K + 1)
+        A = np.empty((K + 1, K + 1))
+        B = np.empty((2, K + 1))
+        free = np.empty(K + 1, np.bool_)
+        S2 = np.empty(K, np.int64)
+        u2 = np.empty(K)
+        for i in range(b * N // nb, (b + 1) * N // nb):
             for r in range(K):
-                u2[r] = 1.0 / K
-        e2 = _qp(QT[:, :, i], qT[:, i], c[i], S2, K, u2, A, B, free)
-        if e2 < E[i]:
-            for r in range(K):
-                S[i, r] = S2[r]
-                U[i, r] = u2[r]
-            E[i] = e2
-            changed += 1
-    return changed
+                S1[r] = S[i, r]
+                u1[r] = U[i, r]
+            _add_best(QT[:, :, i], qT[:, i], c[i], S1, u1, K, n_exact, score, member, order,
+                      Sk, uk, ub, A, B, free)
+            drop = 0
+            for r in range(1, K + 1):
+                if u1[r] < u1[drop]:
+                    drop = r
+            m = 0
+            tot = 0.0
+            for r in range(K + 1):
+                if r != drop:
+                    S2[m] = S1[r]
+                    u2[m] = u1[r]
+                    tot += u1[r]
+                    m += 1
+            if not tot > 0.0:
+                for r in range(K):
+                    u2[r] = 1.0 / K
+            e2 = _qp(QT[:, :, i], qT[:, i], c[i], S2, K, u2, A, B, free)
+            if e2 < E[i]:
+                for r in range(K):
+                    S[i, r] = S2[r]
+                    U[i, r] = u2[r]
+                E[i] = e2
+                changed[b] += 1
+    return changed.sum()
+
+
+def warm():
+    """Load (the first time: compile) every kernel, on a problem of two vertices.
+
+    The K-sparse stage calls it first, so that a compile is seen (and said)
+    before the iterations start.
+    """
+    H, N, k = 3, 2, 2
+    rng = np.random.default_rng(0)
+    G = rng.normal(size=(N, 6, H))
+    QT = np.ascontiguousarray(np.einsum("nrh,nrk->hkn", G, G))
+    qT = np.ascontiguousarray(rng.normal(size=(H, N)))
+    c = np.full(N, 10.0)
+    S = np.tile(np.arange(k, dtype=np.int64), (N, 1))
+    solve_supports(QT, qT, c, S[:, None, :].copy(), np.full((N, 1, k), 0.5))
+    screening_scores(QT, qT, S, np.full((N, k), 0.5))
+    S, U, E = greedy(QT, qT, c, k, 2)
+    swap(QT, qT, c, S, U, E, 2)
