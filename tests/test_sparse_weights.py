@@ -171,3 +171,21 @@ def test_warm_compiles_the_signatures_the_stage_uses():
     removal_scores(*handle_gram(X, vb, Y)[:2], dense.weights)
     # the stage's calls found the warmed code: no second specialisation was compiled
     assert [list(k.signatures) for k in kernels] == before
+
+
+def test_a_slow_kernel_load_is_said_and_a_fast_one_is_not(monkeypatch):
+    import time
+
+    from hsis_nlp import pipeline
+    from hsis_nlp.stages import support_qp
+
+    said = []
+    log = pipeline.StageLog(lambda stage, message: said.append((stage, message)))
+    monkeypatch.setattr(support_qp, "warm", lambda: time.sleep(2.6))
+    pipeline._load_kernels(log)
+    assert len(said) == 1 and said[0][0] == "shippable" and "compiling" in said[0][1]
+    said.clear()
+    monkeypatch.setattr(support_qp, "warm", lambda: None)
+    pipeline._load_kernels(log)
+    time.sleep(2.2)  # the timer was cancelled: nothing comes later either
+    assert said == []

@@ -24,6 +24,7 @@ poses) as a CasADi NLP with ``R R^T = I`` as equality constraints (and
 
 import casadi as ca
 import numpy as np
+from numba import njit
 
 from ..bilinear import reconstruct
 from ..errors import ProblemError
@@ -94,27 +95,62 @@ def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None, energy=True):
     X = np.array(handles, dtype=float, copy=True)
     G3 = X.reshape(R3, 4, H)  # a view: G3[r, c, h] = X[4r + c, h]
     S4, A3 = _weighted_moments(vb, Y, weights)
-    for _ in range(int(sweeps)):
-        for h in (range(H) if order is None else order):
-            sa = S4[3, h, 3, h]  # sum_i w_ih^2
-            if not sa > 0:
-                continue
-            # U = sum_i w_ih vbar_i r_i^T, r_i = y_i - sum_{k != h} w_ik T_k vbar_i
-            U = A3[:, h] - np.einsum("cdk,rdk->cr", S4[:, h], G3) \
-                + S4[:, h, :, h] @ G3[:, :, h].T  # (4, 3P)
-            vc = S4[:3, h, 3, h] / sa
-            dc = U[3] / sa
-            # C_p = sum_i w_ih (v_i - vc) r_ip^T (as sum_i w_ih^2 (v_i - vc) = 0)
-            C = (U[:3] - vc[:, None] * U[3][None]).reshape(3, P, 3).transpose(1, 0, 2)
-            Rp = nearest_rotations(C)  # (P, 3, 3)
-            tp = dc.reshape(P, 3) - Rp @ vc
-            G3[:, :3, h] = Rp.reshape(R3, 3)
-            G3[:, 3, h] = tp.reshape(R3)
+    order = np.arange(H, dtype=np.int64) if order is None else np.asarray(order, np.int64)
+    _procrustes_sweeps(np.ascontiguousarray(S4), np.ascontiguousarray(A3), G3, order,
+                       int(sweeps))
     # the energy from the vertices (the moment form tr(G S G^T) - 2 tr(G A) + sum ||y||^2
     # cancels to round-off near a fit)
     if not energy:
         return X, None
     return X, float(((reconstruct(X, np.asarray(weights, float), vb) - Y) ** 2).sum())
+
+
+@njit(cache=True)
+def _procrustes_sweeps(S4, A3, G3, order, sweeps):
+    """The passes of :func:`rigid_handles` over the handles, in place on ``G3`` (3P, 4, H).
+
+    Handle ``h`` given the others: ``U = A_h - sum_{k != h} S_{hk} G_k^T`` (4, 3P)
+    (``U = sum_i w_ih vbar_i r_i^T``, ``r_i`` the residual without handle ``h``),
+    centre ``v_c = S_hh[:3, 3] / s``, ``d_c = U[3] / s`` (``s = sum_i w_ih^2``),
+    per pose ``C_p = U[:3, p] - v_c U[3, p]^T``, ``R_p`` = :func:`nearest_rotations`
+    of ``C_p`` and ``t_p = d_{c,p} - R_p v_c``.
+    """
+    R3 = G3.shape[0]
+    H = G3.shape[2]
+    P = R3 // 3
+    U = np.empty((4, R3))
+    C = np.empty((3, 3))
+    vc = np.empty(3)
+    for _ in range(sweeps):
+        for h in order:
+            sa = S4[3, h, 3, h]  # sum_i w_ih^2
+            if not sa > 0:
+                continue
+            for c in range(4):
+                for r in range(R3):
+                    v = A3[c, h, r]
+                    for d in range(4):
+                        for k in range(H):
+                            if k != h:
+                                v -= S4[c, h, d, k] * G3[r, d, k]
+                    U[c, r] = v
+            for a in range(3):
+                vc[a] = S4[a, h, 3, h] / sa
+            for p in range(P):
+                for a in range(3):
+                    for b in range(3):
+                        C[a, b] = U[a, 3 * p + b] - vc[a] * U[3, 3 * p + b]
+                u, _, vt = np.linalg.svd(C)
+                # R = V diag(1, 1, det(V U^T)) U^T
+                det = np.linalg.det(vt.T @ u.T)
+                sgn = -1.0 if det < 0 else 1.0
+                for a in range(3):
+                    t = U[3, 3 * p + a] / sa
+                    for b in range(3):
+                        rab = vt[0, a] * u[b, 0] + vt[1, a] * u[b, 1] + sgn * vt[2, a] * u[b, 2]
+                        G3[3 * p + a, b, h] = rab
+                        t -= rab * vc[b]
+                    G3[3 * p + a, 3, h] = t
 
 
 def _weighted_moments(vb, Y, weights):
