@@ -308,6 +308,14 @@ def _add_best(Q, q, c, S, u, k, n_exact, score, member, order, Sk, uk, ub, A, B,
     return best
 
 
+@njit(cache=True)
+def _add_work(H, K):
+    """Work arrays of :func:`_add_best` for supports of up to ``K`` (+ 1) handles out of H."""
+    return (np.empty(H), np.empty(H, np.bool_), np.empty(H, np.int64),
+            np.empty(K + 1, np.int64), np.empty(K + 1), np.empty(K + 1),
+            np.empty((K + 1, K + 1)), np.empty((2, K + 1)), np.empty(K + 1, np.bool_))
+
+
 @njit(cache=True, parallel=True)
 def greedy(QT, qT, c, K, n_exact):
     """Forward selection: from the best single handle, add the one whose QP removes most.
@@ -338,15 +346,7 @@ def greedy(QT, qT, c, K, n_exact):
     E = np.empty(N)
     nb = min(N, CHUNKS)
     for b in prange(nb):
-        score = np.empty(H)
-        member = np.empty(H, np.bool_)
-        order = np.empty(H, np.int64)
-        Sk = np.empty(K + 1, np.int64)
-        uk = np.empty(K + 1)
-        ub = np.empty(K + 1)
-        A = np.empty((K + 1, K + 1))
-        B = np.empty((2, K + 1))
-        free = np.empty(K + 1, np.bool_)
+        score, member, order, Sk, uk, ub, A, B, free = _add_work(H, K)
         for i in range(b * N // nb, (b + 1) * N // nb):
             jb = 0
             eb = np.inf
@@ -393,17 +393,9 @@ def swap(QT, qT, c, S, U, E, n_exact):
     nb = min(N, CHUNKS)
     changed = np.zeros(nb, np.int64)
     for b in prange(nb):
-        score = np.empty(H)
-        member = np.empty(H, np.bool_)
-        order = np.empty(H, np.int64)
+        score, member, order, Sk, uk, ub, A, B, free = _add_work(H, K)
         S1 = np.empty(K + 1, np.int64)
         u1 = np.empty(K + 1)
-        Sk = np.empty(K + 1, np.int64)
-        uk = np.empty(K + 1)
-        ub = np.empty(K + 1)
-        A = np.empty((K + 1, K + 1))
-        B = np.empty((2, K + 1))
-        free = np.empty(K + 1, np.bool_)
         S2 = np.empty(K, np.int64)
         u2 = np.empty(K)
         for i in range(b * N // nb, (b + 1) * N // nb):
