@@ -25,7 +25,6 @@ the function and put it in :data:`STAGES` (and a field in
 
 import dataclasses
 import difflib
-import threading
 import time
 from dataclasses import dataclass
 
@@ -784,19 +783,14 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
 
 
 def _load_kernels(log):
-    """Load (or, the first time, compile) the K-sparse stage's numba kernels, saying so
-    when that takes more than a moment (a compile takes about a minute)."""
-    from .stages.support_qp import warm
+    """Load (or, the first time, compile) the K-sparse and rigid stages' numba kernels,
+    saying so first when numba has to compile them (about a minute)."""
+    from .stages import kernels
 
-    timer = threading.Timer(2.0, log.say, ("shippable", "numba is compiling the K-sparse "
-                                           "kernels (once after an install or upgrade; "
-                                           "cached beside hsis_nlp/stages/support_qp.py)"))
-    timer.daemon = True
-    timer.start()
-    try:
-        warm()
-    finally:
-        timer.cancel()
+    if not kernels.cached():
+        log.say("shippable", "numba is compiling the K-sparse kernels (about a minute, once "
+                "after an install or upgrade; cached beside hsis_nlp/stages/)")
+    kernels.load()
 
 
 def _skin_auto(rest, faces, poses, target, progress, problems_out, blas_threads, **options):

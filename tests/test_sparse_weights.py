@@ -173,19 +173,18 @@ def test_warm_compiles_the_signatures_the_stage_uses():
     assert [list(k.signatures) for k in kernels] == before
 
 
-def test_a_slow_kernel_load_is_said_and_a_fast_one_is_not(monkeypatch):
-    import time
-
+def test_a_compile_is_said_before_it_starts_and_a_cached_load_is_not(monkeypatch):
     from hsis_nlp import pipeline
-    from hsis_nlp.stages import support_qp
+    from hsis_nlp.stages import kernels
 
-    said = []
-    log = pipeline.StageLog(lambda stage, message: said.append((stage, message)))
-    monkeypatch.setattr(support_qp, "warm", lambda: time.sleep(2.6))
+    kernels.load()
+    assert kernels.cached()  # the suite compiled them: the index lists them
+    events = []
+    log = pipeline.StageLog(lambda stage, message: events.append(("say", message)))
+    monkeypatch.setattr(kernels, "load", lambda: events.append(("load", None)))
     pipeline._load_kernels(log)
-    assert len(said) == 1 and said[0][0] == "shippable" and "compiling" in said[0][1]
-    said.clear()
-    monkeypatch.setattr(support_qp, "warm", lambda: None)
+    assert events == [("load", None)]
+    events.clear()
+    monkeypatch.setattr(kernels, "cached", lambda: False)
     pipeline._load_kernels(log)
-    time.sleep(2.2)  # the timer was cancelled: nothing comes later either
-    assert said == []
+    assert [e[0] for e in events] == ["say", "load"] and "compiling" in events[0][1]

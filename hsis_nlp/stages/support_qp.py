@@ -432,8 +432,8 @@ def swap(QT, qT, c, S, U, E, n_exact):
 def warm():
     """Load (the first time: compile) every kernel, on a problem of two vertices.
 
-    The K-sparse stage calls it first, so that a compile is seen (and said)
-    before the iterations start.
+    :func:`hsis_nlp.stages.kernels.load` calls it before the K-sparse stage's
+    iterations.
     """
     H, N, k = 3, 2, 2
     rng = np.random.default_rng(0)
