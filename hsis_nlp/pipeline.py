@@ -323,6 +323,11 @@ class StageLog:
             return True
         return False
 
+    def flush(self):
+        """Show the last message now, where the progress object holds it back
+        (:meth:`hsis_nlp.progress.Progress.flush`)."""
+        self._call("flush")
+
     def warn(self, stage, message):
         """A warning: into ``report["warnings"]`` and to the progress lines (standing out
         where the progress object has ``warn``, see :class:`hsis_nlp.progress.Progress`)."""
@@ -790,6 +795,7 @@ def _load_kernels(log):
     if not kernels.cached():
         log.say("shippable", "numba is compiling the K-sparse kernels (about a minute, once "
                 "after an install or upgrade; cached beside hsis_nlp/stages/)")
+        log.flush()
     kernels.load()
 
 

@@ -109,6 +109,10 @@ class Progress:
             self._flush()
             self._pending = (label, message)
 
+    def flush(self):
+        """Print a pending message now (before a long step that reports nothing)."""
+        self._flush()
+
     def warn(self, stage, message):
         """A warning, on a line of its own that stands out."""
         if self.live:

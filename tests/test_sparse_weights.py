@@ -174,17 +174,21 @@ def test_warm_compiles_the_signatures_the_stage_uses():
 
 
 def test_a_compile_is_said_before_it_starts_and_a_cached_load_is_not(monkeypatch):
+    import io
+
     from hsis_nlp import pipeline
+    from hsis_nlp.progress import Progress
     from hsis_nlp.stages import kernels
 
     kernels.load()
     assert kernels.cached()  # the suite compiled them: the index lists them
-    events = []
-    log = pipeline.StageLog(lambda stage, message: events.append(("say", message)))
-    monkeypatch.setattr(kernels, "load", lambda: events.append(("load", None)))
+    out = io.StringIO()  # not a terminal: plain lines, a message held until the next one
+    log = pipeline.StageLog(Progress(out, interval=0.0))
+    written = []
+    monkeypatch.setattr(kernels, "load", lambda: written.append(out.getvalue()))
     pipeline._load_kernels(log)
-    assert events == [("load", None)]
-    events.clear()
+    assert "compiling" not in written[-1]
     monkeypatch.setattr(kernels, "cached", lambda: False)
     pipeline._load_kernels(log)
-    assert [e[0] for e in events] == ["say", "load"] and "compiling" in events[0][1]
+    # on the screen before the (long) compile starts, not with the next line after it
+    assert "numba is compiling" in written[-1]
