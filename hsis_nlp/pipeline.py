@@ -535,9 +535,11 @@ def shippable_stage(values, options, log):
     log.say("shippable", f"at most {K} influences, {kind} handles")
     _load_kernels(log)
     max_iter = options.shippable_max_iter
+    if max_iter is None:
+        max_iter = SHIPPABLE_MAX_ITER[kind]
     res = shippable_rig(
         inp.vb, inp.Y, fit.X, fit.w, K, rigid=options.rigid, tol=options.shippable_tol,
-        max_iter=SHIPPABLE_MAX_ITER[kind] if max_iter is None else max_iter,
+        max_iter=max_iter,
         warmup_iter=options.shippable_warmup_iter,
         progress=lambda it, E: log.say("shippable", f"iteration {it}: E_RMS ~ "
                                        f"{inp.e_rms(E):.4f}") if it % 5 == 0 else None)
@@ -554,7 +556,7 @@ def shippable_stage(values, options, log):
         log.keep_problem(handles_problem)
     return LbsFit(res.handles, res.weights), {
         "max_influences": K, "handles": kind, "iterations": len(res.history) - 1,
-        "max_iter": SHIPPABLE_MAX_ITER[kind] if max_iter is None else max_iter,
+        "max_iter": max_iter,
         "initial_energy": res.history[0], "energy": res.history[-1],
         "e_rms_history": [float(inp.e_rms(E)) for E in res.history]}
 

@@ -29,7 +29,8 @@ from ..errors import HsisError
 from .rigid_handles import nearest_rotations, region_rigid_fit, rigid_handles
 from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
 
-#: support re-choice (greedy anew and a swap) every this many iterations (see TUNING.md)
+#: support re-choice (an add-drop swap; greedy anew at every GREEDY_EVERY-th) every this
+#: many iterations (see TUNING.md)
 SWAP_EVERY = 2
 #: candidates per support step solved exactly after screening, and add-drop swaps per
 #: re-choice (:func:`~hsis_nlp.stages.sparse_weights.sparse_weights`)
