@@ -262,6 +262,16 @@ def _status_words(solver, status):
             "time_limit": "stopped at its time limit"}.get(status, status)
 
 
+def _mves_convergence(m):
+    """How the MVES's last solve ended, for the summary ('' for old reports without it)."""
+    if not m.get("complete") or "final_solver" not in m:
+        return ""
+    if "optimality" in m:
+        return (f"{m['final_solver']} {_status_words(m['final_solver'], m['status'])} "
+                f"(KKT error {m['optimality']:.0e}), ")
+    return f"{m['final_solver']} {_status_words(m['final_solver'], m['status'])}, "
+
+
 def _summary_table(report, out):
     st = report["stages"]
     w = out.write
@@ -279,7 +289,7 @@ def _summary_table(report, out):
       f"({m['barrier_iterations']} barrier + {m['ipopt_iterations']} IPOPT iterations), "
       f"{m['working_set']} points in the working set, "
       f"{'every point enclosed' if m['complete'] else 'NOT every point enclosed'}, "
-      f"log volume {m['log_volume']:.4f}\n")
+      f"{_mves_convergence(m)}log volume {m['log_volume']:.4f}\n")
     w(f"{'weights':<14}{st['weights']['seconds']:>9.2f}  {st['weights']['sweeps']} active-set sweeps\n")
     for name in ("refine", "shippable"):
         if name in st:

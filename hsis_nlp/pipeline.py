@@ -460,7 +460,10 @@ def mves_stage(values, options, log):
     if simplex.complete and not last.ok:
         log.warn("mves", f"mves: {last.solver} stopped with status {last.status.value} "
                  f"({last.message})")
-    log.say("mves", f"{simplex.message}, log volume "
+    # the convergence of the last solve, stated: its solver's own stopping test
+    final = (f"last solve {last.solver} {last.status.value} ({last.message})"
+             if simplex.complete else "")
+    log.say("mves", f"{simplex.message}, {final + ', ' if final else ''}log volume "
             f"{-np.linalg.slogdet(simplex.A)[1]:.4f}")
     S = np.column_stack([np.ones(H), simplex.corners])  # (H, H): [1, s_h]
     entry = {
@@ -470,6 +473,9 @@ def mves_stage(values, options, log):
         "working_set": int(simplex.working_set.size),
         "excluded": int(simplex.excluded.size),
         "status": last.status.value,
+        "final_solver": last.solver,
+        "final_message": last.message,
+        **({} if last.optimality is None else {"optimality": float(last.optimality)}),
         "round_solver": options.mves_rounds,
         "iterations": int(sum(r.iterations for r in solves)),
         "ipopt_solves": sum(r.solver == "ipopt" for r in solves),
@@ -968,7 +974,9 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
         # its iterates are strictly feasible: a point cut by a limit is a usable start
         usable = (rb.status in (Status.SUCCESS, Status.ITERATION_LIMIT, Status.TIME_LIMIT)
                   and np.isfinite(rb.objective) and rb.constraint_violation <= BARRIER_FEASIBLE)
-        if usable and loose:
+        if usable and (loose or rb.status is Status.SUCCESS):
+            # a final round the barrier solved to its KKT tolerance needs no second solver
+            # (IPOPT agreed within 1-5 iterations at 3-6 s a call at H = 30, TUNING.md)
             return rb
         if usable:
             x0, lam_g0 = rb.x, rb.multipliers["lam_g"]

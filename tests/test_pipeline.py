@@ -100,7 +100,9 @@ def test_mves_time_limit_is_a_warning_and_the_rig_stays_exact_on_the_flat():
     assert cut["stages"]["mves"]["log_volume"] > full["stages"]["mves"]["log_volume"]
 
 
-def test_mves_round_solvers_agree_and_the_last_solve_is_ipopt():
+def test_mves_round_solvers_agree_and_ipopt_finishes_what_the_barrier_does_not(monkeypatch):
+    from hsis_nlp import pipeline
+
     anim = make_animation(n_handles=6, n_poses=6, shape="creature", resolution=14, seed=4,
                           noise=1e-3)
     kw = dict(handles=6, refine=False, flat_options={"max_iter": 30})
@@ -112,9 +114,18 @@ def test_mves_round_solvers_agree_and_the_last_solve_is_ipopt():
     assert fast["stages"]["mves"]["solver_options"]["barrier"]["final"]["tol"] > 0
     assert pure["stages"]["mves"]["solver_options"]["barrier"] is None
     assert mp["barrier_iterations"] == 0 and mp["ipopt_iterations"] == mp["iterations"]
-    # IPOPT finishes the barrier's final rounds (and agrees at once)
-    assert mf["ipopt_solves"] >= 1 and mf["status"] == "success"
-    assert mf["ipopt_iterations"] <= 5 * mf["ipopt_solves"]
+    # the barrier solves its final rounds to its KKT tolerance: no second solver, and the
+    # report says so
+    assert mf["ipopt_solves"] == 0 and mf["status"] == "success"
+    assert mf["final_solver"] == "barrier" and mf["optimality"] <= 1e-9
+    assert "KKT error" in mf["final_message"]
+    # a final round the barrier leaves unconverged goes on to IPOPT (and it agrees soon)
+    monkeypatch.setitem(pipeline.MVES_BARRIER_FINAL, "max_iter", 3)
+    _, cut = skin(anim, **kw)
+    mc = cut["stages"]["mves"]
+    assert mc["complete"] and mc["ipopt_solves"] >= 1 and mc["final_solver"] == "ipopt"
+    assert mc["status"] == "success" and "optimality" not in mc
+    assert abs(mc["log_volume"] - mf["log_volume"]) < 0.5
     # the simplex is exact either way: the rig's error is the flat's
     for rep in (fast, pure):
         assert rep["e_rms"] == pytest.approx(rep["flat_lower_bound_e_rms"], rel=1e-6, abs=1e-9)

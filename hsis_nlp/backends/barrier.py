@@ -31,6 +31,7 @@ rounds that grow the MVES working set and leaves the final solve to IPOPT.
 import time
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 from ..errors import SolverError
 from ..problem import MvesPairs
@@ -53,6 +54,11 @@ MU_FACTOR, MU_POWER = 0.2, 1.0
 MU_END_PAIRS = 10.0
 #: Armijo constant of the backtracking search on the barrier function
 ARMIJO = 1e-4
+#: a step whose barrier function rises by at most ROUNDOFF |phi| passes the Armijo test: the
+#: round-off of phi (~ 1e-16 |phi|); without it the final rounds of the pipeline's MVES
+#: stalled at a KKT error of ~ 5e-10, halving steps to 1e-8 until the iteration limit
+#: (TUNING.md)
+ROUNDOFF = 10 * np.finfo(float).eps
 #: the line search gives up below this step (numerical trouble)
 MIN_STEP = 1e-14
 #: inertia correction (IPOPT's): first delta, growth while small / large, decrease, bounds
@@ -201,7 +207,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         phi = -ld - mu * log_barrier(W)
         Wsafe = np.where(mask, W, 1.0)
         sig = np.where(mask, lam / Wsafe, 0.0)
-        S = _pair_grams(sig, Z)
+        S = _pair_grams(sig, Z, mask)
         K4 = np.empty((k, H, k, H))
         K4[:] = S[k][None, :, None, :]
         ar = np.arange(k)
@@ -209,10 +215,14 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         # Hessian of -log|det A|: Ai[c, g] Ai[d, h] at ((h, c), (g, d))
         K4[:, :k, :, :k] += np.einsum("cg,dh->hcgd", Ai, Ai)
         K = K4.reshape(k * H, k * H)
-        # its regulariser: the metric ||A^{-1} dA||^2 (AiTAi[h, g] at ((h, c), (g, c)))
-        G4 = np.zeros((k, H, k, H))
-        G4[:, ar, :, ar] = (Ai.T @ Ai)[None]
-        L, delta = _regularised_cholesky(K, delta, G4.reshape(k * H, k * H))
+
+        def metric(Ai=Ai):
+            # the regulariser: the metric ||A^{-1} dA||^2 (AiTAi[h, g] at ((h, c), (g, c))),
+            # built only when K itself is not positive definite
+            G4 = np.zeros((k, H, k, H))
+            G4[:, ar, :, ar] = (Ai.T @ Ai)[None]
+            return G4.reshape(k * H, k * H)
+        L, delta = _regularised_cholesky(K, delta, metric)
         if L is None:
             status, message = Status.NUMERICAL_TROUBLE, "Newton matrix could not be regularised"
             break
@@ -228,7 +238,9 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         a = a_p
         while True:
             phi_n, W_n, ld_n = barrier(theta + a * d, mu)
-            if phi_n <= phi + ARMIJO * a * slope:
+            # Armijo, up to the round-off of phi: near the KKT point the decrease of a
+            # Newton step falls below it and the search would halve the step forever
+            if phi_n <= phi + ARMIJO * a * slope + ROUNDOFF * abs(phi):
                 break
             a /= 2
             if a < MIN_STEP:
@@ -244,10 +256,10 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
                                      MULTIPLIER_CLIP * mu / Wsafe), 0.0)
         hist.append((time.perf_counter() - t0, -ld))
     return _result(problem, _x_from_theta(theta), status, message, it, t0, opts, hist,
-                   _multipliers(theta, lam, mask, Z))
+                   _multipliers(theta, lam, mask, Z), _kkt_error(theta, lam, mask, Z))
 
 
-def _pair_grams(sig, Z):
+def _pair_grams(sig, Z, mask=None):
     """``S_h = sum_i sig_ih zh_i zh_i^T`` (H, H, H) without an (N, H^2) array.
 
     Parameters
@@ -255,11 +267,19 @@ def _pair_grams(sig, Z):
     sig : (N, H) float array
     Z : (N, H) float array
         ``zh_i = [z_i; 1]``.
+    mask : (N, H) bool array, optional
+        The pairs with ``sig_ih != 0``: each sum runs over its facet's pairs
+        only (a working-set point brings the pairs of a few facets).
     """
     H = sig.shape[1]
     S = np.empty((H, H, H))
     for h in range(H):
-        np.dot(Z.T * sig[:, h], Z, out=S[h])
+        if mask is None:
+            np.dot(Z.T * sig[:, h], Z, out=S[h])
+        else:
+            rows = np.flatnonzero(mask[:, h])
+            Zr = Z[rows]
+            np.dot(Zr.T * sig[rows, h], Zr, out=S[h])
     return S
 
 
@@ -274,43 +294,54 @@ def _regularised_cholesky(K, delta, G=None):
     used (IPOPT's inertia rule, DELTA_*). ``delta`` starts at a third of the
     last one.
 
+    Parameters
+    ----------
+    K : (n, n) float array
+    delta : float
+        The last iteration's ``delta``.
+    G : (n, n) float array, or callable returning one, optional
+        A callable is called only when ``K`` itself is not positive definite.
+
     Returns
     -------
     L : (n, n) float array or None
-        None when ``K`` is not finite or no ``delta`` worked.
+        Lower triangular; None when ``K`` is not finite or no ``delta`` worked.
     delta : float
     """
     n = K.shape[0]
-    if not np.isfinite(K).all():  # np.linalg.cholesky returns NaN for NaN without failing
+    if not np.isfinite(K).all():  # a Cholesky routine may return NaN for NaN without failing
         return None, delta
     identity = G is None
     if identity:
-        G = np.eye(n)
         top = DELTA_MAX * max(float(np.abs(np.diag(K)).max()), 1.0)
     else:
         top = 1.0 + 1e-9  # K + G is positive definite (see above) up to round-off
-        G = G + 1e-12 * max(float(np.abs(np.diag(G)).max()), 1e-300) * np.eye(n)
+    Gm = None
     d = delta / DELTA_SHRINK if delta >= 3e-8 else 0.0
     while True:
-        try:
-            L = np.linalg.cholesky(K + d * G if d > 0 else K)
-            if np.isfinite(L).all():
-                return L, d
-        except np.linalg.LinAlgError:
-            pass
+        if d > 0 and Gm is None:
+            if identity:
+                Gm = np.eye(n)
+            else:
+                Gm = G() if callable(G) else G
+                Gm = Gm + 1e-12 * max(float(np.abs(np.diag(Gm)).max()), 1e-300) * np.eye(n)
+        L, info = dpotrf(K + d * Gm if d > 0 else K, lower=1, clean=1)
+        if info == 0 and np.isfinite(np.diag(L)).all():
+            return L, d
         if d >= top:
             break
         d = min(max(30.0 * d, DELTA_FIRST), top)
     if identity:
         return None, delta
     # round-off at delta = 1: the identity rule as the last resort
-    return _regularised_cholesky(K + G, 0.0, None)
+    return _regularised_cholesky(K + Gm, 0.0, None)
 
 
 def _cho_solve(L, r):
-    from scipy.linalg import solve_triangular
-
-    return solve_triangular(L.T, solve_triangular(L, r, lower=True), lower=False)
+    """``x`` with ``L L^T x = r`` for the lower Cholesky factor ``L`` (n, n), ``r`` (n,)."""
+    x, info = dpotrs(L, r, lower=1)
+    assert info == 0, info  # only an argument error sets it
+    return x
 
 
 def _max_step(v, dv, tau):
@@ -335,7 +366,19 @@ def _multipliers(theta, lam, mask, Z):
     return {"lam_g": np.concatenate([-lam[mask], nu]), "lam_x": np.zeros(H * H)}
 
 
-def _result(problem, x, status, message, it, t0, opts, hist, multipliers):
+def _kkt_error(theta, lam, mask, Z):
+    """The KKT error at ``(theta, lam)``: ``max(|grad f - J^T lam|, |lam w|)`` (the stopping test)."""
+    k, H = theta.shape
+    Ai = np.linalg.inv(theta[:, :k])
+    gf = np.zeros((k, H))
+    gf[:, :k] = -Ai.T
+    U = Z @ theta.T
+    W = np.column_stack([U, 1.0 - U.sum(axis=1)])
+    rd = float(np.abs(gf - (lam[:, :k] - lam[:, k:]).T @ Z).max())
+    return max(rd, float(np.abs((lam * W)[mask]).max()) if mask.any() else 0.0)
+
+
+def _result(problem, x, status, message, it, t0, opts, hist, multipliers, optimality=None):
     return Result.at(
         problem, x, status, "barrier",
         native_status=status.value,
@@ -347,4 +390,5 @@ def _result(problem, x, status, message, it, t0, opts, hist, multipliers):
         options=opts,
         history=hist,
         multipliers=multipliers or {},
+        optimality=optimality,
     )

@@ -219,6 +219,8 @@ EXTREME_PER_DIM, EXTREME_MIN, RANDOM_PER_HANDLE = 4, 32, 4
 PER_FACET_MIN, PER_ROUND = 5, 100
 #: a point added brings the pairs of the facets with w_ih < NEAR / H
 NEAR = 0.5
+#: least outward move of a facet whose pairs hold with w_ih = 0 exactly (_facets_pushed)
+PUSH_FLOOR = 1e-12
 
 
 def initial_simplex(z, margin=START_MARGIN):
@@ -444,6 +446,45 @@ def _strictly_enclosing(A, b, z, facets, margin=START_MARGIN):
     return A / s, b / s + (1.0 - 1.0 / s) / H
 
 
+def _facets_pushed(A, b, z, facets, margin=START_MARGIN):
+    r"""The simplex ``(A, b)`` with only its violated facets moved out until the pairs hold.
+
+    With barycentric ``w`` and ``c >= 0`` (H,), ``w' = (w + c) / (1 + 1^T c)``
+    (``At' = T At`` with ``T = (I + c 1^T) / (1 + 1^T c)``) is again
+    barycentric: facet ``h`` moves out by ``c_h`` and a facet with
+    ``c_g = 0`` stays where it was, its points as close to it as before
+    (relatively). ``c_h = (1 + margin) (-\min_i w_ih)`` for a facet whose
+    pairs do not all hold strictly, so a round that adds a few points starts
+    from the last solve's point on every other facet instead of a simplex
+    enlarged about its centroid (:func:`_strictly_enclosing`), which took the
+    barrier far from its last solution (TUNING.md).
+
+    Parameters
+    ----------
+    A : (k, k) float array
+    b : (k,) float array
+    z : (n, k) float array
+    facets : (n, k+1) bool array
+        Constraints that must hold strictly.
+    margin : float
+
+    Returns
+    -------
+    A : (k, k) float array
+    b : (k,) float array
+    """
+    k = A.shape[0]
+    H = k + 1
+    w = np.where(facets, barycentric(A, b, z), np.inf)
+    wmin = w.min(axis=0)  # (H,), inf for a facet without pairs
+    c = np.where(wmin <= 0, (1.0 + margin) * -np.minimum(wmin, 0.0) + PUSH_FLOOR, 0.0)
+    if not c.any():
+        return A, b
+    T = (np.eye(H) + np.outer(c, np.ones(H))) / (1.0 + c.sum())
+    At = T @ _homogeneous(A, b)
+    return At[:k, :k], At[:k, k]
+
+
 def _extreme_points(z, n_dirs, rng):
     k = z.shape[1]
     dirs = np.vstack([np.eye(k), -np.eye(k), np.ones((1, k)), -np.ones((1, k)),
@@ -544,7 +585,7 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     for rnd in range(max_rounds):
         ws = np.flatnonzero(pairs.any(axis=1))
         sub = pairs[ws]
-        A0, b0 = _strictly_enclosing(A, b, zk[ws], sub)
+        A0, b0 = _facets_pushed(A, b, zk[ws], sub)
         prob = mves_problem(zk[ws], A0, b0, facets=sub)
         n_in = int(sub.sum())
         lam_g0 = None
