@@ -2,7 +2,8 @@
 
 files -> mesh -> Stage 1 (per-vertex transforms) -> Stage 2 (closest flat,
 a CasADi NLP) -> Stage 3 (MVES, a CasADi NLP on a growing working set: the
-barrier back-end grows it, IPOPT solves the final round) -> Stage 4
+barrier back-end solves its rounds, IPOPT any final round the barrier leaves
+unconverged) -> Stage 4
 (weights QP) -> Stage 5 (refinement) -> Rig.
 All stages work in normalised coordinates (:mod:`hsis_nlp.normalised`:
 rest centroid at the origin, half the rest bounding-box diagonal = 1); the
@@ -74,9 +75,9 @@ MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
              "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
              "mu_init": 1e-4, "mu_strategy": "monotone"}
 #: with ``mves_rounds="barrier"`` (default) the growing rounds are solved by the structured
-#: barrier back-end (loosely, like MVES_LOOSE) and each final round by it to ``tol`` before
-#: IPOPT, warm-started there, checks and finishes it (1 iteration when it agrees): much
-#: faster iterations on the same working sets. The final barrier solve may take 300
+#: barrier back-end (loosely, like MVES_LOOSE) and each final round by it to ``tol``; IPOPT,
+#: warm-started there, finishes a final round only when the barrier stops short of ``tol``
+#: (much faster iterations on the same working sets). The final barrier solve may take 300
 #: iterations: cut earlier, IPOPT went on far longer from its unconverged point (TUNING.md)
 MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 30, "mu_init": 1e-2}
 MVES_BARRIER_WARM = {"mu_init": 1e-4}
@@ -727,10 +728,12 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
             (exact weights, not the minimum volume; reported as a warning).
         mves_rounds : str
             Solver of the MVES rounds that grow the working set:
-            ``"barrier"`` (default; the structured barrier back-end, then
-            IPOPT finishes each final round from its point) or ``"ipopt"``
-            (IPOPT throughout, loose while growing). Either way the last
-            solve is IPOPT's.
+            ``"barrier"`` (default; the structured barrier back-end, also
+            for the final rounds; IPOPT finishes a final round from its
+            point when it stops short of its tolerance) or ``"ipopt"``
+            (IPOPT throughout, loose while growing). The report's
+            ``final_solver``, ``final_message`` (and ``optimality``, the
+            barrier's KKT error) say how the last solve ended.
         max_influences : int or None
             At most this many non-zero weights per vertex (4 for glTF and
             game engines), found jointly with the handles from the dense rig
@@ -948,11 +951,11 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
     """One MVES working-set solve (the ``solve`` of :func:`enclosing_simplex`).
 
     With ``rounds="barrier"``: the barrier back-end solves the round (loosely
-    while the set grows); a final round goes on to IPOPT from the barrier's
-    point and multipliers, so that IPOPT's result is the one returned (also
-    when the barrier stopped at its iteration or time limit: its iterates
-    are strictly feasible); if the barrier fails, IPOPT solves the round
-    from ``x0`` as it would without it. ``log`` collects every Result. With
+    while the set grows); a final round it solves to its KKT tolerance is
+    returned as it is, one it stops short of (its iteration or time limit:
+    its iterates are strictly feasible) goes on to IPOPT from the barrier's
+    point and multipliers, and IPOPT's result is returned; if the barrier
+    fails, IPOPT solves the round from ``x0`` as it would without it. ``log`` collects every Result. With
     a ``deadline`` (``time.perf_counter()`` seconds) each solve gets the
     time left, but at least a second: a round started before the MVES time
     limit cannot run far beyond it (see TUNING.md).

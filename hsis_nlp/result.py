@@ -64,7 +64,8 @@ class Result:
     optimality : float, optional
         The back-end's own stationarity measure at ``x`` where it has one
         (the ``varpro`` back-end: the relative decrease one more ALS
-        half-step would give); None otherwise.
+        half-step would give; the ``barrier`` back-end: its KKT error);
+        None otherwise.
     recommended_options : dict
         The options the problem recommended that were applied because the
         caller did not set them (:func:`hsis_nlp.backends.solve`; also in

@@ -135,6 +135,21 @@ def test_mves_round_solvers_agree_and_ipopt_finishes_what_the_barrier_does_not(m
         skin(anim, mves_rounds="simplex", **kw)
 
 
+@pytest.mark.slow
+def test_mves_final_rounds_converge_in_the_barrier_on_cat_poses_h15(shared_data):
+    from hsis_nlp import load_animation
+
+    # before the barrier's Armijo test allowed the round-off of phi, a final round here
+    # stalled at KKT error ~5e-10 (steps halved to 1e-8 until 300 iterations) and IPOPT
+    # had to finish it
+    anim = load_animation(shared_data / "cat-poses.obj", shared_data / "cat-poses")
+    _, report = skin(anim, handles=15, refine=False)
+    m = report["stages"]["mves"]
+    assert m["complete"] and m["final_solver"] == "barrier" and m["status"] == "success"
+    assert m["ipopt_solves"] == 0 and m["optimality"] <= 1e-9
+    assert report["e_rms"] == pytest.approx(report["flat_lower_bound_e_rms"], rel=1e-6)
+
+
 def test_mves_round_keeps_the_barrier_point_of_a_time_limit(monkeypatch):
     from hsis_nlp import pipeline
     from hsis_nlp.result import Status

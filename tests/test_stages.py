@@ -165,6 +165,43 @@ def test_initial_simplex_is_regular_and_encloses_every_point(k):
     np.testing.assert_allclose(d, d[0], rtol=1e-10)
 
 
+def test_pushed_facets_move_out_only_where_pairs_are_violated():
+    from hsis_nlp.stages.mves import _facets_pushed, _homogeneous, initial_simplex
+
+    rng = np.random.default_rng(3)
+    k = 4
+    H = k + 1
+    z = rng.standard_normal((400, k))
+    A, b = initial_simplex(z)
+    # facets 0 and 1 moved in (the push's map with c < 0): some points are outside them only
+    c_in = np.array([-0.12, -0.1, 0.0, 0.0, 0.0])
+    At = (np.eye(H) + np.outer(c_in, np.ones(H))) / (1 + c_in.sum()) @ _homogeneous(A, b)
+    A, b = At[:k, :k], At[:k, k]
+    pairs = np.zeros((400, H), bool)
+    pairs[:150] = True
+    w = barycentric(A, b, z)
+    violated = (np.where(pairs, w, np.inf) < 0).any(axis=0)
+    assert violated.tolist() == [True, True, False, False, False]
+    A2, b2 = _facets_pushed(A, b, z, pairs, margin=0.05)
+    w2 = barycentric(A2, b2, z)
+    assert w2[pairs].min() > 0  # every pair strictly holds: an interior start
+    # w' = (w + c) / (1 + 1^T c) with c = 0 on the facets no pair violated: those facets
+    # did not move (their points keep w_ih / w'_ih = 1 + 1^T c) ...
+    scale = w[:, ~violated] / w2[:, ~violated]
+    np.testing.assert_allclose(scale, scale[0, 0], rtol=1e-9)
+    C = scale[0, 0] - 1.0
+    c = w2 * (1 + C) - w
+    np.testing.assert_allclose(c - c[0], 0.0, atol=1e-9)  # one shift per facet (the formula)
+    assert np.all(c[0, ~violated] == pytest.approx(0.0, abs=1e-12)) and np.all(c[0, violated] > 0)
+    # ... the old simplex lies inside the new one, whose volume grew by (1 + 1^T c)^k
+    assert barycentric(A2, b2, simplex_vertices(A, b)).min() > -1e-12
+    grow = np.linalg.slogdet(A)[1] - np.linalg.slogdet(A2)[1]
+    assert grow == pytest.approx(k * np.log1p(C), rel=1e-9)
+    # nothing to push: the same simplex
+    A3, b3 = _facets_pushed(A2, b2, z, pairs)
+    assert A3 is A2 and b3 is b2
+
+
 def test_mves_hess_lag_matches_the_dense_formula_and_finite_differences():
     import casadi as ca
 

@@ -24,8 +24,9 @@ The method is IPOPT's monotone scheme without the filter: ``mu`` falls when
 the barrier problem is solved to ``kappa mu``, steps stop at the fraction
 ``tau`` of the distance to the boundary, a backtracking (Armijo) search on
 the barrier function, and ``delta`` grows until the matrix is positive
-definite (``-log|det A|`` is not convex). The pipeline uses it for the
-rounds that grow the MVES working set and leaves the final solve to IPOPT.
+definite (``-log|det A|`` is not convex). The pipeline uses it for every
+MVES working-set round and hands a final round to IPOPT only when it stops
+short of ``tol``. ``Result.optimality`` is the KKT error of the point returned.
 """
 
 import time

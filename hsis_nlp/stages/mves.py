@@ -507,8 +507,9 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     system. A point that later leaves through another facet gets that pair
     then. The rounds stop when no point is outside; the result encloses
     every point to ``tol`` whatever the working set. Each round starts from
-    the last simplex enlarged about its centroid until the new pairs hold
-    strictly (an interior start for IPOPT).
+    the last simplex with the facets that new pairs violate moved out until
+    they hold strictly (:func:`_facets_pushed`: an interior start that keeps
+    the other facets where the last solve left them).
 
     Rounds and times of both round solvers on the benchmark animations are
     in TUNING.md.
