@@ -586,3 +586,37 @@ def test_barrier_regulariser_is_bounded_by_the_simplex_metric():
     np.testing.assert_allclose(L @ L.T, K + delta * G, atol=1e-9)
     L2, d2 = _regularised_cholesky(K, 0.0)  # the identity rule still works
     assert L2 is not None and d2 > 0
+
+
+def test_barrier_newton_matrix_is_the_pairs_gauss_newton_part_plus_the_logdet_hessian():
+    from hsis_nlp.backends.barrier import _newton_matrix, _pair_grams
+
+    rng = np.random.default_rng(8)
+    N, k = 40, 3
+    H = k + 1
+    Z = np.column_stack([rng.standard_normal((N, k)), np.ones(N)])
+    mask = rng.random((N, H)) < 0.6
+    sig = np.where(mask, rng.random((N, H)), 0.0)
+    theta = rng.standard_normal((k, H)) + 3 * np.eye(k, H)
+    Ai = np.linalg.inv(theta[:, :k])
+    K = _newton_matrix(_pair_grams(sig, Z, mask), Ai)
+    # J^T Sigma J from the Jacobian rows of the pairs: w_ih = theta_h . zh_i (h < k),
+    # w_ik = 1 - sum_h theta_h . zh_i; theta flattened row-major
+    Kc = np.zeros((k * H, k * H))
+    for i in range(N):
+        for h in range(H):
+            if mask[i, h]:
+                row = np.zeros((k, H))
+                row[:] = -Z[i] if h == k else 0.0
+                if h < k:
+                    row[h] = Z[i]
+                Kc += sig[i, h] * np.outer(row.ravel(), row.ravel())
+    # Hessian of -log|det A| by central differences of its gradient -A^{-T} (b has none)
+    def grad(t):
+        g = np.zeros((k, H))
+        g[:, :k] = -np.linalg.inv(t.reshape(k, H)[:, :k]).T
+        return g.ravel()
+    e = 1e-6
+    x = theta.ravel()
+    Hf = np.column_stack([(grad(x + e * u) - grad(x - e * u)) / (2 * e) for u in np.eye(k * H)])
+    np.testing.assert_allclose(K, Kc + Hf, atol=1e-6)

@@ -209,13 +209,8 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         Wsafe = np.where(mask, W, 1.0)
         sig = np.where(mask, lam / Wsafe, 0.0)
         S = _pair_grams(sig, Z, mask)
-        K4 = np.empty((k, H, k, H))
-        K4[:] = S[k][None, :, None, :]
+        K = _newton_matrix(S, Ai)
         ar = np.arange(k)
-        K4[ar, :, ar, :] += S[:k]
-        # Hessian of -log|det A|: Ai[c, g] Ai[d, h] at ((h, c), (g, d))
-        K4[:, :k, :, :k] += np.einsum("cg,dh->hcgd", Ai, Ai)
-        K = K4.reshape(k * H, k * H)
 
         def metric(Ai=Ai):
             # the regulariser: the metric ||A^{-1} dA||^2 (AiTAi[h, g] at ((h, c), (g, c))),
@@ -258,6 +253,37 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         hist.append((time.perf_counter() - t0, -ld))
     return _result(problem, _x_from_theta(theta), status, message, it, t0, opts, hist,
                    _multipliers(theta, lam, mask, Z), _kkt_error(theta, lam, mask, Z))
+
+
+def _newton_matrix(S, Ai):
+    """``blockdiag(S_h) + 1 1^T (x) S_k`` plus the Hessian of ``-log|det A|`` (kH, kH).
+
+    Parameters
+    ----------
+    S : (H, H, H) float array
+        The pair Grams (:func:`_pair_grams`).
+    Ai : (k, k) float array
+        ``A^{-1}``.
+
+    Returns
+    -------
+    (kH, kH) float array
+        Rows and columns ``(h, c)`` of ``theta`` (row-major); the Hessian term
+        is ``Ai[c, g] Ai[d, h]`` at ``((h, c), (g, d))`` for ``c, d < k``.
+    """
+    k = Ai.shape[0]
+    H = k + 1
+    K = np.empty((k * H, k * H))
+    K4 = K.reshape(k, H, k, H)
+    # written in place (an einsum into the strided view), then the Grams added: half the
+    # time of adding a (k, k, k, k) temporary to a broadcast copy (TUNING.md)
+    np.einsum("cg,dh->hcgd", Ai, Ai, out=K4[:, :k, :, :k])
+    K4[:, k, :, :] = 0.0
+    K4[:, :k, :, k] = 0.0
+    K4 += S[k][None, :, None, :]
+    for h in range(k):
+        K4[h, :, h, :] += S[h]
+    return K
 
 
 def _pair_grams(sig, Z, mask=None):
