@@ -955,10 +955,11 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
     returned as it is, one it stops short of (its iteration or time limit:
     its iterates are strictly feasible) goes on to IPOPT from the barrier's
     point and multipliers, and IPOPT's result is returned; if the barrier
-    fails, IPOPT solves the round from ``x0`` as it would without it. ``log`` collects every Result. With
-    a ``deadline`` (``time.perf_counter()`` seconds) each solve gets the
-    time left, but at least a second: a round started before the MVES time
-    limit cannot run far beyond it (see TUNING.md).
+    fails, IPOPT solves the round from ``x0`` as it would without it.
+    ``log`` collects every Result. With a ``deadline``
+    (``time.perf_counter()`` seconds) each solve gets the time left, but at
+    least a second: a round started before the MVES time limit cannot run
+    far beyond it (see TUNING.md).
     """
     def time_left(solver):
         if deadline is None:
@@ -979,7 +980,7 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
                   and np.isfinite(rb.objective) and rb.constraint_violation <= BARRIER_FEASIBLE)
         if usable and (loose or rb.status is Status.SUCCESS):
             # a final round the barrier solved to its KKT tolerance needs no second solver
-            # (IPOPT agreed within 1-5 iterations at 3-6 s a call at H = 30, TUNING.md)
+            # (IPOPT agreed within 2-5 iterations at 2.6-4.5 s a call at H = 30, TUNING.md)
             return rb
         if usable:
             x0, lam_g0 = rb.x, rb.multipliers["lam_g"]

@@ -394,7 +394,7 @@ def _multipliers(theta, lam, mask, Z):
 
 
 def _kkt_error(theta, lam, mask, Z):
-    """The KKT error at ``(theta, lam)``: ``max(|grad f - J^T lam|, |lam w|)`` (the stopping test)."""
+    """KKT error at ``(theta, lam)``: ``max(|grad f - J^T lam|, |lam w|)``, the stopping test's."""
     k, H = theta.shape
     Ai = np.linalg.inv(theta[:, :k])
     gf = np.zeros((k, H))
