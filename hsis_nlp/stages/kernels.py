@@ -12,7 +12,8 @@ def _kernels():
     from . import rigid_handles, support_qp
 
     return [support_qp.solve_supports, support_qp.screening_scores, support_qp.greedy,
-            support_qp.swap, rigid_handles._procrustes_sweeps]
+            support_qp.swap, rigid_handles._procrustes_sweeps,
+            rigid_handles._max_trace_rotations]
 
 
 def cached():
@@ -38,3 +39,4 @@ def load():
     G3 = np.zeros((3 * P, 4, H))
     rigid_handles._procrustes_sweeps(S4, np.zeros((4, H, 3 * P)), G3,
                                      np.arange(H, dtype=np.int64), 1)
+    rigid_handles.max_trace_rotations(np.eye(3)[None])

@@ -31,6 +31,9 @@ from ..errors import ProblemError
 from ..problem import Block, Problem
 from .per_vertex import homogeneous, stacked_positions
 
+#: most Jacobi sweeps of :func:`max_trace_rotation` (it converges in 3-6)
+JACOBI_SWEEPS = 30
+
 
 def nearest_rotations(C):
     """Rotations maximising ``tr(R C)`` (the Procrustes solution, det +1).
@@ -54,6 +57,113 @@ def nearest_rotations(C):
     V = V.copy()
     V[..., :, 2] *= d[..., None]
     return V @ Ut
+
+
+@njit(cache=True)
+def max_trace_rotation(C, R):
+    r"""The rotation maximising ``tr(R C)``, written into ``R`` (3, 3): Horn's quaternion form.
+
+    With ``R = R(q)`` for a unit quaternion ``q = (w, x, y, z)``, ``tr(R C) = q^T N q``
+    for the symmetric 4 x 4 matrix
+
+    .. math:: N = \begin{pmatrix}
+              c_{xx}+c_{yy}+c_{zz} & c_{yz}-c_{zy} & c_{zx}-c_{xz} & c_{xy}-c_{yx} \\
+              \cdot & c_{xx}-c_{yy}-c_{zz} & c_{xy}+c_{yx} & c_{zx}+c_{xz} \\
+              \cdot & \cdot & -c_{xx}+c_{yy}-c_{zz} & c_{yz}+c_{zy} \\
+              \cdot & \cdot & \cdot & -c_{xx}-c_{yy}+c_{zz} \end{pmatrix},
+
+    so ``q`` is its eigenvector of the largest eigenvalue (cyclic Jacobi to
+    round-off): the same rotation as :func:`nearest_rotations` (det +1, also
+    for rank-deficient ``C``), without a LAPACK call per 3 x 3 matrix.
+
+    Parameters
+    ----------
+    C : (3, 3) float array
+    R : (3, 3) float array
+        Output.
+    """
+    N = np.empty((4, 4))
+    N[0, 0] = C[0, 0] + C[1, 1] + C[2, 2]
+    N[1, 1] = C[0, 0] - C[1, 1] - C[2, 2]
+    N[2, 2] = -C[0, 0] + C[1, 1] - C[2, 2]
+    N[3, 3] = -C[0, 0] - C[1, 1] + C[2, 2]
+    N[0, 1] = N[1, 0] = C[1, 2] - C[2, 1]
+    N[0, 2] = N[2, 0] = C[2, 0] - C[0, 2]
+    N[0, 3] = N[3, 0] = C[0, 1] - C[1, 0]
+    N[1, 2] = N[2, 1] = C[0, 1] + C[1, 0]
+    N[1, 3] = N[3, 1] = C[2, 0] + C[0, 2]
+    N[2, 3] = N[3, 2] = C[1, 2] + C[2, 1]
+    V = np.eye(4)
+    for _ in range(JACOBI_SWEEPS):
+        off = 0.0
+        diag = 0.0
+        for a in range(4):
+            diag += N[a, a] * N[a, a]
+            for b in range(a + 1, 4):
+                off += N[a, b] * N[a, b]
+        if not off > 1e-30 * diag:
+            break
+        for a in range(3):
+            for b in range(a + 1, 4):
+                nab = N[a, b]
+                if nab == 0.0:
+                    continue
+                theta = (N[b, b] - N[a, a]) / (2.0 * nab)
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(4):
+                    x, y = N[k, a], N[k, b]
+                    N[k, a] = c * x - s * y
+                    N[k, b] = s * x + c * y
+                for k in range(4):
+                    x, y = N[a, k], N[b, k]
+                    N[a, k] = c * x - s * y
+                    N[b, k] = s * x + c * y
+                for k in range(4):
+                    x, y = V[k, a], V[k, b]
+                    V[k, a] = c * x - s * y
+                    V[k, b] = s * x + c * y
+    j = 0
+    for a in range(1, 4):
+        if N[a, a] > N[j, j]:
+            j = a
+    nrm = np.sqrt(V[0, j] ** 2 + V[1, j] ** 2 + V[2, j] ** 2 + V[3, j] ** 2)
+    w, x, y, z = V[0, j] / nrm, V[1, j] / nrm, V[2, j] / nrm, V[3, j] / nrm
+    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[0, 1] = 2.0 * (x * y - w * z)
+    R[0, 2] = 2.0 * (x * z + w * y)
+    R[1, 0] = 2.0 * (x * y + w * z)
+    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[1, 2] = 2.0 * (y * z - w * x)
+    R[2, 0] = 2.0 * (x * z - w * y)
+    R[2, 1] = 2.0 * (y * z + w * x)
+    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+
+
+@njit(cache=True)
+def _max_trace_rotations(C, R):
+    """:func:`max_trace_rotation` of each of ``C`` (M, 3, 3) into ``R`` (M, 3, 3)."""
+    for m in range(C.shape[0]):
+        max_trace_rotation(C[m], R[m])
+
+
+def max_trace_rotations(C):
+    """:func:`nearest_rotations` by the compiled :func:`max_trace_rotation` (the same rotations).
+
+    Parameters
+    ----------
+    C : (..., 3, 3) float array
+
+    Returns
+    -------
+    (..., 3, 3) float array
+    """
+    C = np.asarray(C, dtype=float)
+    Cm = np.ascontiguousarray(C.reshape(-1, 3, 3))
+    R = np.empty_like(Cm)
+    _max_trace_rotations(Cm, R)
+    return R.reshape(C.shape)
 
 
 def _handle_contribution(Xh, vb_s, P):
@@ -112,7 +222,7 @@ def _procrustes_sweeps(S4, A3, G3, order, sweeps):
     Handle ``h`` given the others: ``U = A_h - sum_{k != h} S_{hk} G_k^T`` (4, 3P)
     (``U = sum_i w_ih vbar_i r_i^T``, ``r_i`` the residual without handle ``h``),
     centre ``v_c = S_hh[:3, 3] / s``, ``d_c = U[3] / s`` (``s = sum_i w_ih^2``),
-    per pose ``C_p = U[:3, p] - v_c U[3, p]^T``, ``R_p`` = :func:`nearest_rotations`
+    per pose ``C_p = U[:3, p] - v_c U[3, p]^T``, ``R_p`` = :func:`max_trace_rotation`
     of ``C_p`` and ``t_p = d_{c,p} - R_p v_c``.
     """
     R3 = G3.shape[0]
@@ -120,6 +230,7 @@ def _procrustes_sweeps(S4, A3, G3, order, sweeps):
     P = R3 // 3
     U = np.empty((4, R3))
     C = np.empty((3, 3))
+    Rp = np.empty((3, 3))
     vc = np.empty(3)
     for _ in range(sweeps):
         for h in order:
@@ -140,16 +251,12 @@ def _procrustes_sweeps(S4, A3, G3, order, sweeps):
                 for a in range(3):
                     for b in range(3):
                         C[a, b] = U[a, 3 * p + b] - vc[a] * U[3, 3 * p + b]
-                u, _, vt = np.linalg.svd(C)
-                # R = V diag(1, 1, det(V U^T)) U^T
-                det = np.linalg.det(vt.T @ u.T)
-                sgn = -1.0 if det < 0 else 1.0
+                max_trace_rotation(C, Rp)
                 for a in range(3):
                     t = U[3, 3 * p + a] / sa
                     for b in range(3):
-                        rab = vt[0, a] * u[b, 0] + vt[1, a] * u[b, 1] + sgn * vt[2, a] * u[b, 2]
-                        G3[3 * p + a, b, h] = rab
-                        t -= rab * vc[b]
+                        G3[3 * p + a, b, h] = Rp[a, b]
+                        t -= Rp[a, b] * vc[b]
                     G3[3 * p + a, 3, h] = t
 
 
