@@ -6,14 +6,19 @@ Run from the repository root::
     python benchmarks/shippable_settings.py
     python benchmarks/shippable_settings.py --cases lion-poses:10 --kinds rigid \\
         --settings '{"every 5": {"swap_every": 5}, "every 2": {"swap_every": 2}}'
+    python benchmarks/shippable_settings.py --seeds 0,1,2,3
 
 For each case and handle kind the dense rig is made once (``skin``'s stages
 1-5 with the options ``skin(max_influences=4, rigid=...)`` uses, so the rigid
 kind has its shorter flat), then :func:`hsis_nlp.stages.shippable.shippable_rig`
 runs once per setting from it. A setting is a dict of ``shippable_rig``
-keywords (``swap_every``, ``max_iter``, ``warmup_iter``, ``tol``) and module
-constants of ``hsis_nlp.stages.shippable`` in capitals (``GREEDY_EVERY``,
-``RIGID_SWEEPS``, ``N_EXACT``, ``SWAPS``, ...). E_RMS is that of the stage's
+keywords (``swap_every``, ``max_iter``, ``warmup_iter``, ``tol``) and
+module constants of ``hsis_nlp.stages.shippable`` in capitals (``GREEDY_EVERY``,
+``RIGID_SWEEPS``, ``N_EXACT``, ``SWAPS``, ``EXCHANGE``, ...).
+Each setting runs once per seed of the random vertex subsets (``--seeds``,
+``shippable_rig(seed=...)``): the alternation ends in one of several local
+minima, and which one depends on the subsets, so a setting is judged by the
+mean and the worst over the seeds. E_RMS is that of the stage's
 energy (normalised coordinates, as the progress lines print it; the written
 rig's E_RMS by ``hsis evaluate`` is the same number up to rounding). One BLAS
 thread (as ``skin``). The kernels are loaded before the first timing.
@@ -33,11 +38,8 @@ sys.path.insert(0, str(REPO))
 
 #: the settings compared by default: the defaults before and after the re-choice change
 DEFAULT_SETTINGS = {
-    "re-choice every 5, greedy each time, 30 its": {"swap_every": 5, "GREEDY_EVERY": 1,
-                                                    "max_iter": 30},
-    "every 2, greedy each time, 30 its": {"swap_every": 2, "GREEDY_EVERY": 1, "max_iter": 30},
-    "every 2, greedy every other, 30 its": {"swap_every": 2, "GREEDY_EVERY": 2, "max_iter": 30},
-    "every 2, greedy every other, 60 its": {"swap_every": 2, "GREEDY_EVERY": 2, "max_iter": 60},
+    "add-drop swaps on every vertex": {"EXCHANGE": False},
+    "exchanges on every vertex (default)": {},
 }
 KEYWORDS = ("swap_every", "max_iter", "warmup_iter", "tol")
 
@@ -48,16 +50,19 @@ def main(argv=None):
                     default=["cat-poses:10", "lion-poses:10", "horse-gallop:10", "cat-poses:20"])
     ap.add_argument("--kinds", default="affine,rigid")
     ap.add_argument("--settings", default=None, help="JSON: {name: setting}")
+    ap.add_argument("--seeds", default="0,1,2,3",
+                    help="seeds of the random vertex subsets, comma-separated")
     ap.add_argument("--out", default=str(REPO / "results" / "shippable-settings.md"))
     args = ap.parse_args(argv)
     settings = json.loads(args.settings) if args.settings else DEFAULT_SETTINGS
+    seeds = [int(x) for x in args.seeds.split(",")]
 
     from threadpoolctl import threadpool_limits
 
     import hsis_nlp as hn
     from hsis_nlp.data import data_dir
-    from hsis_nlp.pipeline import STAGES, SHIPPABLE_WARMUP_ITER, SHIPPABLE_TOL, SkinInputs, \
-        StageLog, last_fit, run_stages, skin_options
+    from hsis_nlp.pipeline import STAGES, SHIPPABLE_MAX_ITER, SHIPPABLE_WARMUP_ITER, \
+        SHIPPABLE_TOL, SkinInputs, StageLog, last_fit, run_stages, skin_options
     from hsis_nlp.stages import shippable, support_qp
 
     support_qp.warm()
@@ -70,12 +75,13 @@ def main(argv=None):
         f"; git {git}; {time.strftime('%Y-%m-%dT%H:%M:%S%z')}; load average "
         f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}.",
         "",
-        "E_RMS of the stage's energy (thousandths of half the rest bounding-box diagonal); "
-        "s: seconds of `shippable_rig` alone (one BLAS thread, numba's threads); its: "
-        "iterations on every vertex.",
+        "E_RMS of the stage's energy (thousandths of half the rest bounding-box diagonal), "
+        f"mean and worst over the seeds {', '.join(map(str, seeds))} of the random vertex "
+        "subsets, then each seed's; s: mean seconds of `shippable_rig` alone (one BLAS "
+        "thread, numba's threads); its: iterations on every vertex, per seed.",
         "",
-        "| case | kind | setting | E_RMS | s | its |",
-        "|---|---|---|---|---|---|",
+        "| case | kind | setting | E_RMS mean | worst | per seed | s | its |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     with threadpool_limits(1, user_api="blas"):
         for case in args.cases:
@@ -88,24 +94,29 @@ def main(argv=None):
                 values, _ = run_stages(inputs, opts, StageLog(), stages=STAGES[:-1])
                 fit = last_fit(values)
                 for label, setting in settings.items():
-                    kw = {"swap_every": shippable.SWAP_EVERY, "max_iter": 30,
+                    kw = {"swap_every": shippable.SWAP_EVERY, "max_iter": SHIPPABLE_MAX_ITER[kind],
                           "warmup_iter": SHIPPABLE_WARMUP_ITER, "tol": SHIPPABLE_TOL}
                     kw.update({k: v for k, v in setting.items() if k in KEYWORDS})
                     consts = {k: v for k, v in setting.items() if k not in KEYWORDS}
                     saved = {k: getattr(shippable, k) for k in consts}
                     for k, v in consts.items():
                         setattr(shippable, k, v)
+                    errors, seconds, its = [], [], []
                     try:
-                        t = time.perf_counter()
-                        res = shippable.shippable_rig(inputs.vb, inputs.Y, fit.X, fit.w, 4,
-                                                      rigid=kind == "rigid", **kw)
-                        seconds = time.perf_counter() - t
+                        for seed in seeds:
+                            t = time.perf_counter()
+                            res = shippable.shippable_rig(inputs.vb, inputs.Y, fit.X, fit.w, 4,
+                                                          rigid=kind == "rigid", seed=seed, **kw)
+                            seconds.append(time.perf_counter() - t)
+                            errors.append(inputs.e_rms(res.history[-1]))
+                            its.append(len(res.history) - 1)
                     finally:
                         for k, v in saved.items():
                             setattr(shippable, k, v)
                     row = (f"| {name} H={H} | {kind} | {label} | "
-                           f"{inputs.e_rms(res.history[-1]):.4f} | {seconds:.2f} | "
-                           f"{len(res.history) - 1} |")
+                           f"{sum(errors) / len(errors):.4f} | {max(errors):.4f} | "
+                           f"{' '.join(f'{e:.3f}' for e in errors)} | "
+                           f"{sum(seconds) / len(seconds):.2f} | {' '.join(map(str, its))} |")
                     print(row, flush=True)
                     lines.append(row)
     Path(args.out).write_text("\n".join(lines) + "\n")

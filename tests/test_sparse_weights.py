@@ -9,8 +9,8 @@ from hsis_nlp.backends import solve
 from hsis_nlp.errors import ProblemError
 from hsis_nlp.stages.per_vertex import homogeneous, stacked_positions
 from hsis_nlp.stages.sparse_weights import (
-    drop_one, greedy_supports, handle_gram, removal_scores, solve_on_support,
-    sparse_weights, sparse_weights_problem, support_weights, swap_supports)
+    drop_one, exchange_supports, greedy_supports, handle_gram, removal_scores,
+    solve_on_support, sparse_weights, sparse_weights_problem, support_weights, swap_supports)
 
 
 def _random_rig(N=40, P=3, H=6, seed=0):
@@ -96,6 +96,34 @@ def test_greedy_and_swaps_never_lose_and_find_good_supports():
     dense = solve_on_support(Q, q, c, np.tile(np.arange(6), (40, 1)))
     top = np.argsort(-dense.weights, axis=1)[:, :2]
     assert sw.energy.sum() < solve_on_support(Q, q, c, top).energy.sum()
+
+
+def test_exchange_takes_the_best_one_for_one_exchange_when_every_candidate_is_solved():
+    rest, poses, X, vb, Y = _random_rig(N=60, H=7, seed=6)
+    Q, q, c = handle_gram(X, vb, Y)
+    N, H, K = 60, 7, 3
+    cur = solve_on_support(Q, q, c, np.tile(np.arange(K), (N, 1)))
+    # every exchange of a member for a non-member, solved on its own
+    best = cur.energy.copy()
+    for r in range(K):
+        for h in range(K, H):
+            S = np.tile(np.arange(K), (N, 1))
+            S[:, r] = h
+            best = np.minimum(best, solve_on_support(Q, q, c, S).energy)
+    full = exchange_supports(Q, q, c, cur, n_exact=H - K + 1)
+    np.testing.assert_allclose(full.energy, best, rtol=1e-9, atol=1e-12)
+    assert (best < cur.energy - 1e-9).any()  # the exchanges do help here
+    # screened (one candidate per leaving member): never worse than the current support
+    one = exchange_supports(Q, q, c, cur, n_exact=1)
+    assert (one.energy <= cur.energy + 1e-12).all() and (one.energy >= best - 1e-9).all()
+    assert ((one.weights > 0).sum(axis=1) <= K).all()
+    for i in range(N):  # the weights are the support's QP solution
+        assert len(set(one.support[i])) == K
+        np.testing.assert_allclose(one.energy[i], _brute_force(Q[i], q[i], c[i],
+                                                               list(one.support[i])),
+                                   rtol=1e-9, atol=1e-12)
+    via = sparse_weights(Q, q, c, K, current=cur, greedy=False, exchange=True)
+    assert (via.energy <= one.energy + 1e-12).all()
 
 
 def test_sparse_weights_keeps_the_current_support_where_it_is_better():

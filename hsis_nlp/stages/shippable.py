@@ -4,11 +4,14 @@ Starting from the dense HSIS rig ``(X, W)`` the alternation
 
 1. start: an affine (least squares) or rigid (:func:`region_rigid_fit`)
    fit per region and pose, region = each vertex's dominant dense handle;
+   from it, a warm-up of steps 2-3 on a random subset of the vertices;
 2. weights: :func:`sparse_weights` (supports by the error each candidate
    handle removes: greedy at the start; every ``swap_every`` iterations an
    add-drop swap, and at every :data:`GREEDY_EVERY`-th of those a greedy
-   selection anew, the previous support kept where nothing does better;
-   the weights on the fixed supports in between);
+   selection anew (on every vertex, the re-choices without it make the best
+   one-for-one exchange instead of the swap, :data:`EXCHANGE`), the previous
+   support kept where nothing does better; the weights on the fixed supports
+   in between);
 3. handles: least squares for fixed weights (affine,
    :func:`handles_given_coefficients`) or SSDR's weighted Procrustes sweep
    (rigid, :func:`rigid_handles`);
@@ -26,7 +29,7 @@ import numpy as np
 
 from ..bilinear import handles_given_coefficients
 from ..errors import HsisError
-from .rigid_handles import nearest_rotations, region_rigid_fit, rigid_handles
+from .rigid_handles import max_trace_rotations, region_rigid_fit, rigid_handles
 from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
 
 #: support re-choice (an add-drop swap; greedy anew at every GREEDY_EVERY-th) every this
@@ -37,6 +40,10 @@ SWAP_EVERY = 2
 N_EXACT, SWAPS = 2, 1
 #: greedy selection anew at every this many re-choices (the others only swap)
 GREEDY_EVERY = 2
+#: on every vertex (not in the warm-up), a re-choice without a greedy selection makes the
+#: best one-for-one exchange (:func:`~hsis_nlp.stages.sparse_weights.exchange_supports`)
+#: instead of an add-drop swap (see TUNING.md)
+EXCHANGE = True
 #: smallest vertex subset of a warm-up
 MIN_WARMUP_VERTICES = 500
 #: Procrustes passes over the rigid handles per iteration (each pass costs O(H^2 P), after
@@ -68,7 +75,7 @@ class ShippableRig(NamedTuple):
 
 def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4,
                   max_iter=100, max_time=None, swap_every=SWAP_EVERY, warmup_iter=0,
-                  warmup_fraction=0.25, progress=None, should_stop=None):
+                  warmup_fraction=0.25, seed=0, progress=None, should_stop=None):
     """Alternate K-sparse weights and affine or rigid handles from a dense rig.
 
     Parameters
@@ -100,6 +107,10 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
         fewer than :data:`MIN_WARMUP_VERTICES`); the iterations on every
         vertex then start from their handles (with supports chosen anew).
     warmup_fraction : float
+    seed : int
+        Seed of the warm-up's random vertex subset. The alternation ends in
+        one of several local minima, and which one depends on the subset
+        (``benchmarks/shippable_settings.py --seeds`` shows the spread).
     progress : callable, optional
         ``progress(iteration, energy)`` (iterations on every vertex).
     should_stop : callable, optional
@@ -124,16 +135,19 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
         onehot = np.zeros_like(weights)
         onehot[np.arange(N), np.argmax(weights, axis=1)] = 1.0
         X = handles_given_coefficients(onehot, vb, Y)
+    rng = np.random.default_rng(seed)
     n_sub = int(round(warmup_fraction * N))
-    if warmup_iter and n_sub < N and n_sub >= MIN_WARMUP_VERTICES:
-        # the warm-up iterations on a random subset of the vertices (fixed seed): the
-        # handles they find start the iterations on every vertex
-        sub = np.sort(np.random.default_rng(0).choice(N, n_sub, replace=False))
+    warm = bool(warmup_iter) and MIN_WARMUP_VERTICES <= n_sub < N
+    if warm:
+        sub = np.sort(rng.choice(N, n_sub, replace=False))
+        # the warm-up iterations on a random subset of the vertices: the handles they find
+        # start the iterations on every vertex
         X, _, _ = _alternate(vb[sub], Y[sub], X, K, rigid, warmup_iter, 0.0, swap_every,
-                             max_time, None, should_stop)
+                             None if max_time is None else max_time - (time.perf_counter() - t0),
+                             None, should_stop)
     X, sw, hist = _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every,
                              None if max_time is None else max_time - (time.perf_counter() - t0),
-                             progress, should_stop)
+                             progress, should_stop, exchange=EXCHANGE)
     return ShippableRig(X, sw.weights, sw.support, hist)
 
 
@@ -144,19 +158,22 @@ def _extrapolated(X, Xn, alpha, rigid):
         return Xe
     R3, H = Xe.shape[0] // 4, Xe.shape[1]
     T = Xe.reshape(R3 // 3, 3, 4, H).transpose(0, 3, 1, 2)  # (P, H, 3, 4)
-    # the rotation nearest to M maximises tr(R M^T): nearest_rotations of C = M^T
-    T[..., :3] = nearest_rotations(np.swapaxes(T[..., :3], -1, -2))
+    # the rotation nearest to M maximises tr(R M^T): max_trace_rotations of C = M^T
+    T[..., :3] = max_trace_rotations(np.swapaxes(T[..., :3], -1, -2))
     return np.ascontiguousarray(T.transpose(0, 2, 3, 1)).reshape(-1, H)
 
 
-def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress, should_stop):
+def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress, should_stop,
+               exchange=False):
     """The alternation of :func:`shippable_rig` from handles ``X``: (X, SparseWeights, history).
 
     Each iteration: the handles for the current weights (rigid: ``RIGID_SWEEPS``
     Procrustes passes), then the weights (every ``swap_every``-th iteration
-    the supports re-chosen: greedy anew and one swap, each vertex keeping the
-    best of those and its current support), then an extrapolated point
-    ``X + alpha (X_new - X)`` with its weights on the new supports, kept when
+    the supports re-chosen: greedy anew and one swap, or, with ``exchange``
+    and no greedy selection, one exchange; each vertex keeps the best of
+    those and its current support),
+    then an extrapolated point ``X + alpha (X_new - X)`` with its weights on
+    the new supports, kept when
     it is lower (``alpha`` grows on success, falls back on failure, as the
     alternating flat back-end's).
     """
@@ -175,7 +192,8 @@ def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress
         if (it - 1) % swap_every == 0:
             greedy = ((it - 1) // swap_every) % GREEDY_EVERY == 0
             swn = sparse_weights(*handle_gram(Xn, vb, Y), K, current=sw, greedy=greedy,
-                                  swaps=SWAPS, n_exact=N_EXACT)
+                                  swaps=SWAPS, n_exact=N_EXACT,
+                                  exchange=exchange and not greedy)
         else:
             swn = solve_fixed_support(Xn, vb, Y, sw)
         En = float(swn.energy.sum())

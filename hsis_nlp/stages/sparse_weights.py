@@ -218,6 +218,35 @@ def swap_supports(Q, q, c, current, n_exact=2):
     return SparseWeights(support_weights(S, U, H), S, E)
 
 
+def exchange_supports(Q, q, c, current, n_exact=1):
+    """The best one-for-one exchange per vertex (:func:`~hsis_nlp.stages.support_qp.exchange`).
+
+    Every member is tried as the one to leave; the ``n_exact`` best-screened
+    non-members are solved exactly in its place.
+
+    Parameters
+    ----------
+    Q : (N, H, H) float array
+    q : (N, H) float array
+    c : (N,) float array
+    current : SparseWeights
+    n_exact : int
+
+    Returns
+    -------
+    SparseWeights
+        Error per vertex no larger than ``current``'s.
+    """
+    N, H = q.shape
+    S = np.array(current.support, dtype=np.int64)
+    if S.shape[1] >= H or S.shape[1] < 2:
+        return current
+    U = np.ascontiguousarray(np.take_along_axis(current.weights, S, axis=1), dtype=float)
+    E = np.array(current.energy, dtype=float)
+    support_qp.exchange(*_kernel_inputs(Q, q, c), S, U, E, int(n_exact))
+    return SparseWeights(support_weights(S, U, H), S, E)
+
+
 def drop_one(Q, q, c, current):
     """Shrink every support by one handle: the member whose removal costs least error.
 
@@ -262,7 +291,7 @@ def _best_of(a, b):
                          np.where(take, b.energy, a.energy))
 
 
-def sparse_weights(Q, q, c, K, current=None, greedy=True, swaps=1, n_exact=2):
+def sparse_weights(Q, q, c, K, current=None, greedy=True, swaps=1, n_exact=2, exchange=False):
     """K-sparse weights for fixed handles: supports chosen by the error they remove.
 
     Parameters
@@ -280,10 +309,13 @@ def sparse_weights(Q, q, c, K, current=None, greedy=True, swaps=1, n_exact=2):
     greedy : bool
         Also try the greedy forward selection (:func:`greedy_supports`).
     swaps : int
-        Rounds of :func:`swap_supports`.
+        Rounds of :func:`swap_supports` (of :func:`exchange_supports` with
+        ``exchange``).
     n_exact : int
         Candidates per step solved exactly after screening by
-        :func:`removal_scores`.
+        :func:`removal_scores` (one per exchange with ``exchange``).
+    exchange : bool
+        Exchanges instead of add-drop swaps.
 
     Returns
     -------
@@ -305,7 +337,8 @@ def sparse_weights(Q, q, c, K, current=None, greedy=True, swaps=1, n_exact=2):
         g = greedy_supports(Q, q, c, K, n_exact=n_exact)
         best = g if best is None else _best_of(best, g)
     for _ in range(int(swaps)):
-        nxt = swap_supports(Q, q, c, best, n_exact=n_exact)
+        nxt = (exchange_supports(Q, q, c, best, n_exact=1) if exchange
+               else swap_supports(Q, q, c, best, n_exact=n_exact))
         if nxt is best:
             break
         best = nxt

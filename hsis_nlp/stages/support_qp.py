@@ -18,7 +18,8 @@ batched array code is bound by the per-call overhead of numpy.
 The drivers loop over vertices (and candidate supports) in compiled code:
 :func:`solve_supports` (QPs on given supports), :func:`screening_scores`
 (the error a line search towards each handle removes), :func:`greedy`
-(forward selection) and :func:`swap` (one add-drop move). numba caches the
+(forward selection), :func:`swap` (one add-drop move) and :func:`exchange`
+(the best one-for-one exchange). numba caches the
 compiled code beside this file (or in ``NUMBA_CACHE_DIR``).
 """
 
@@ -263,8 +264,11 @@ def screening_scores(QT, qT, S, U):
 
 
 @njit(cache=True)
-def _add_best(Q, q, c, S, u, k, n_exact, score, member, order, Sk, uk, ub, A, B, free):
+def _add_best(Q, q, c, S, u, k, n_exact, score, member, order, Sk, uk, ub, A, B, free,
+              exclude=-1):
     """Add to ``S[:k]`` the best of its ``n_exact`` best-scored non-members; new error.
+
+    A handle ``exclude`` (>= 0) is never added.
 
     On return ``S[:k+1]`` and ``u[:k+1]`` hold the best support and its weights.
     """
@@ -273,6 +277,8 @@ def _add_best(Q, q, c, S, u, k, n_exact, score, member, order, Sk, uk, ub, A, B,
     member[:] = False
     for r in range(k):
         member[S[r]] = True
+    if exclude >= 0:
+        member[exclude] = True
     n = 0
     for h in range(H):
         if not member[h]:
@@ -429,6 +435,82 @@ def swap(QT, qT, c, S, U, E, n_exact):
     return changed.sum()
 
 
+@njit(cache=True, parallel=True)
+def exchange(QT, qT, c, S, U, E, n_exact):
+    """The best one-for-one exchange per vertex, kept where it lowers the error (in place).
+
+    For each member ``r``: the QP on the support without it, then the
+    ``n_exact`` non-members that :func:`screening_scores` ranks best from that
+    solution added back (``r`` itself excluded) and solved exactly:
+    ``K (1 + n_exact)`` QPs per vertex. Unlike :func:`swap`, the member that
+    leaves is not fixed in advance (the least-weight one) but chosen by the
+    error of the exchange.
+
+    Parameters
+    ----------
+    QT : (H, H, N) float array
+        ``Q_i`` batch-last (contiguous).
+    qT : (H, N) float array
+    c : (N,) float array
+    S : (N, K) int array
+    U : (N, K) float array
+    E : (N,) float array
+        Errors of ``U``; all three updated where an exchange helps.
+    n_exact : int
+
+    Returns
+    -------
+    int
+        How many vertices changed support.
+    """
+    H, N = qT.shape
+    K = S.shape[1]
+    if K >= H or K < 2:
+        return 0
+    nb = min(N, CHUNKS)
+    changed = np.zeros(nb, np.int64)
+    for b in prange(nb):
+        score, member, order, Sk, uk, ub, A, B, free = _add_work(H, K)
+        S1 = np.empty(K, np.int64)
+        u1 = np.empty(K)
+        Sb = np.empty(K, np.int64)
+        wb = np.empty(K)
+        for i in range(b * N // nb, (b + 1) * N // nb):
+            Q = QT[:, :, i]
+            q = qT[:, i]
+            eb = E[i]
+            found = False
+            for r in range(K):
+                m = 0
+                tot = 0.0
+                for a in range(K):
+                    if a != r:
+                        S1[m] = S[i, a]
+                        u1[m] = U[i, a]
+                        tot += U[i, a]
+                        m += 1
+                if not tot > 0.0:
+                    for a in range(K - 1):
+                        u1[a] = 1.0 / (K - 1)
+                _qp(Q, q, c[i], S1, K - 1, u1, A, B, free)
+                # the dropped handle is a member for the screening, so it is not re-added
+                e = _add_best(Q, q, c[i], S1, u1, K - 1, n_exact, score, member, order,
+                              Sk, uk, ub, A, B, free, S[i, r])
+                if e < eb:
+                    eb = e
+                    found = True
+                    for a in range(K):
+                        Sb[a] = S1[a]
+                        wb[a] = u1[a]
+            if found:
+                for a in range(K):
+                    S[i, a] = Sb[a]
+                    U[i, a] = wb[a]
+                E[i] = eb
+                changed[b] += 1
+    return changed.sum()
+
+
 def warm():
     """Load (the first time: compile) every kernel, on a problem of two vertices.
 
@@ -446,3 +528,4 @@ def warm():
     screening_scores(QT, qT, S, np.full((N, k), 0.5))
     S, U, E = greedy(QT, qT, c, k, 2)
     swap(QT, qT, c, S, U, E, 2)
+    exchange(QT, qT, c, S, U, E, 1)
