@@ -38,8 +38,8 @@ sys.path.insert(0, str(REPO))
 
 #: the settings compared by default: the defaults before and after the re-choice change
 DEFAULT_SETTINGS = {
-    "add-drop swaps on every vertex": {"EXCHANGE": False},
-    "exchanges on every vertex (default)": {},
+    "add-drop swaps": {"EXCHANGE": False},
+    "exchanges without greedy (default)": {},
 }
 KEYWORDS = ("swap_every", "max_iter", "warmup_iter", "tol")
 
