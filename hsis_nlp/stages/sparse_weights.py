@@ -208,14 +208,9 @@ def swap_supports(Q, q, c, current, n_exact=2):
     SparseWeights
         Error per vertex no larger than ``current``'s.
     """
-    N, H = q.shape
-    S = np.array(current.support, dtype=np.int64)
-    if S.shape[1] >= H:
+    if current.support.shape[1] >= q.shape[1]:
         return current
-    U = np.ascontiguousarray(np.take_along_axis(current.weights, S, axis=1), dtype=float)
-    E = np.array(current.energy, dtype=float)
-    support_qp.swap(*_kernel_inputs(Q, q, c), S, U, E, int(n_exact))
-    return SparseWeights(support_weights(S, U, H), S, E)
+    return _moved(support_qp.swap, Q, q, c, current, n_exact)
 
 
 def exchange_supports(Q, q, c, current, n_exact=1):
@@ -237,13 +232,20 @@ def exchange_supports(Q, q, c, current, n_exact=1):
     SparseWeights
         Error per vertex no larger than ``current``'s.
     """
-    N, H = q.shape
-    S = np.array(current.support, dtype=np.int64)
-    if S.shape[1] >= H or S.shape[1] < 2:
+    if not 2 <= current.support.shape[1] < q.shape[1]:
         return current
+    return _moved(support_qp.exchange, Q, q, c, current, n_exact)
+
+
+def _moved(kernel, Q, q, c, current, n_exact):
+    """``current`` after a support move ``kernel`` of :mod:`~hsis_nlp.stages.support_qp`
+    (:func:`~hsis_nlp.stages.support_qp.swap` or ``exchange``: in place, per vertex,
+    kept where it lowers the error)."""
+    H = q.shape[1]
+    S = np.array(current.support, dtype=np.int64)
     U = np.ascontiguousarray(np.take_along_axis(current.weights, S, axis=1), dtype=float)
     E = np.array(current.energy, dtype=float)
-    support_qp.exchange(*_kernel_inputs(Q, q, c), S, U, E, int(n_exact))
+    kernel(*_kernel_inputs(Q, q, c), S, U, E, int(n_exact))
     return SparseWeights(support_weights(S, U, H), S, E)
 
 
