@@ -189,7 +189,7 @@ def test_warm_compiles_the_signatures_the_stage_uses():
 
     support_qp.warm()
     kernels = [support_qp.solve_supports, support_qp.screening_scores, support_qp.greedy,
-               support_qp.swap]
+               support_qp.swap, support_qp.exchange]
     before = [list(k.signatures) for k in kernels]
     assert all(before)
     rest, poses, X, vb, Y = _random_rig(N=600, P=3, H=6, seed=9)

@@ -12,7 +12,7 @@ def _kernels():
     from . import rigid_handles, support_qp
 
     return [support_qp.solve_supports, support_qp.screening_scores, support_qp.greedy,
-            support_qp.swap, rigid_handles._procrustes_sweeps,
+            support_qp.swap, support_qp.exchange, rigid_handles._procrustes_sweeps,
             rigid_handles._max_trace_rotations]
 
 

@@ -493,7 +493,7 @@ def exchange(QT, qT, c, S, U, E, n_exact):
                     for a in range(K - 1):
                         u1[a] = 1.0 / (K - 1)
                 _qp(Q, q, c[i], S1, K - 1, u1, A, B, free)
-                # the dropped handle is a member for the screening, so it is not re-added
+                # the member that left is not added back (that would be the current support)
                 e = _add_best(Q, q, c[i], S1, u1, K - 1, n_exact, score, member, order,
                               Sk, uk, ub, A, B, free, S[i, r])
                 if e < eb:
