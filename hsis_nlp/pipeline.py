@@ -77,11 +77,11 @@ MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
 #: with ``mves_rounds="barrier"`` (default) the growing rounds are solved by the structured
 #: barrier back-end (loosely, like MVES_LOOSE) and each final round by it to ``tol``; IPOPT,
 #: warm-started there, finishes a final round only when the barrier stops short of ``tol``
-#: (much faster iterations on the same working sets). The final barrier solve may take 300
+#: (much faster iterations on the same working sets). The final barrier solve may take 600
 #: iterations: cut earlier, IPOPT went on far longer from its unconverged point (TUNING.md)
 MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 30, "mu_init": 1e-2}
 MVES_BARRIER_WARM = {"mu_init": 1e-4}
-MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 300, "mu_init": 1e-5}
+MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 600, "mu_init": 1e-5}
 MVES_ROUNDS = ("barrier", "ipopt")
 #: a barrier point violating the constraints by at most this is a usable start for IPOPT
 #: (its iterates are strictly feasible: more means it failed)
