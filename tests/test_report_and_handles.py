@@ -26,7 +26,9 @@ def test_summary_comes_first_and_agrees_with_what_was_printed(anim):
     assert s["unit"] == UNIT and s["e_rms"] == rep["e_rms"] and s["handles"] == 4
     assert s["handle_kind"] == "affine" and s["influences"] == rep["weights_per_vertex"]
     assert set(s["seconds"]) == set(rep["stages"]) | {"total"}
-    assert sum(v for k, v in s["seconds"].items() if k != "total") <= s["seconds"]["total"]
+    # each figure is rounded to 1 ms, so their sum may pass the rounded total by 0.5 ms each
+    stages = [v for k, v in s["seconds"].items() if k != "total"]
+    assert sum(stages) <= s["seconds"]["total"] + 5e-4 * len(s["seconds"])
     assert f"E_RMS {rep['e_rms']:.4f}" in s["result"]
     # solver internals are under their stage
     assert "warmup_iter" in rep["stages"]["closest_flat"]["solver_options"]
