@@ -7,8 +7,7 @@ from hsis_nlp.backends import solve
 from hsis_nlp.errors import ProblemError
 from hsis_nlp.stages.per_vertex import homogeneous, stacked_positions
 from hsis_nlp.stages.rigid_handles import (
-    max_trace_rotations, nearest_rotations, region_rigid_fit, rigid_handles, rigid_handles_problem,
-    rigidity_violation)
+    nearest_rotations, region_rigid_fit, rigid_handles, rigid_handles_problem, rigidity_violation)
 from hsis_nlp.synthetic import _rotation as _rodrigues
 from hsis_nlp.synthetic import make_animation
 
@@ -37,16 +36,26 @@ def test_nearest_rotations_are_proper_and_optimal():
         assert (np.einsum("nij,nji->n", Z, C) <= best + 1e-12).all()
 
 
+def _svd_rotations(C):
+    """The SVD form of the Procrustes rotation: ``V diag(1, 1, det(V U^T)) U^T``."""
+    U, _, Vt = np.linalg.svd(C)
+    V = np.swapaxes(Vt, -1, -2).copy()
+    Ut = np.swapaxes(U, -1, -2)
+    d = np.sign(np.linalg.det(V @ Ut))
+    V[..., :, 2] *= np.where(d == 0, 1.0, d)[..., None]
+    return V @ Ut
+
+
 def test_compiled_rotations_equal_the_svd_form_also_for_degenerate_inputs():
-    """Horn's quaternion form (max_trace_rotations) gives nearest_rotations' optimum."""
+    """Horn's quaternion form (nearest_rotations) gives the SVD form's optimum."""
     rng = np.random.default_rng(3)
     C = rng.normal(size=(400, 3, 3))
     C[:40, :, 2] = 0.0  # rank 2
     C[40:80] = np.einsum("na,nb->nab", rng.normal(size=(40, 3)), rng.normal(size=(40, 3)))
     C[80:90] = 0.0
     C[90:100] = -np.eye(3)  # a half turn is optimal, about any axis
-    C[100:140] = 5.0 * nearest_rotations(C[100:140]) + 1e-9 * rng.normal(size=(40, 3, 3))
-    R, Rsvd = max_trace_rotations(C), nearest_rotations(C)
+    C[100:140] = 5.0 * _svd_rotations(C[100:140]) + 1e-9 * rng.normal(size=(40, 3, 3))
+    R, Rsvd = nearest_rotations(C), _svd_rotations(C)
     np.testing.assert_allclose(np.swapaxes(R, 1, 2) @ R, np.broadcast_to(np.eye(3), R.shape),
                                atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
@@ -54,7 +63,7 @@ def test_compiled_rotations_equal_the_svd_form_also_for_degenerate_inputs():
     assert (tr(R) >= tr(Rsvd) - 1e-12 * (1 + np.abs(C).sum(axis=(1, 2)))).all()
     # where the optimum is unique (full rank, distinct singular values) it is the same matrix
     np.testing.assert_allclose(R[140:], Rsvd[140:], atol=1e-10)
-    assert max_trace_rotations(C[:7].reshape(7, 1, 3, 3)).shape == (7, 1, 3, 3)
+    assert nearest_rotations(C[:7].reshape(7, 1, 3, 3)).shape == (7, 1, 3, 3)
 
 
 def test_region_fit_recovers_rigid_regions_exactly():

@@ -39,4 +39,4 @@ def load():
     G3 = np.zeros((3 * P, 4, H))
     rigid_handles._procrustes_sweeps(S4, np.zeros((4, H, 3 * P)), G3,
                                      np.arange(H, dtype=np.int64), 1)
-    rigid_handles.max_trace_rotations(np.eye(3)[None])
+    rigid_handles.nearest_rotations(np.eye(3)[None])

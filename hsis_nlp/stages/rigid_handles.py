@@ -35,30 +35,6 @@ from .per_vertex import homogeneous, stacked_positions
 JACOBI_SWEEPS = 30
 
 
-def nearest_rotations(C):
-    """Rotations maximising ``tr(R C)`` (the Procrustes solution, det +1).
-
-    .. math:: C = U \\Sigma V^T \\;\\Rightarrow\\; R = V \\,\\mathrm{diag}(1, 1, \\det(V U^T))\\, U^T
-
-    Parameters
-    ----------
-    C : (..., 3, 3) float array
-        Cross-covariances ``sum_i a_i (v_i - v_c)(d_i - d_c)^T``.
-
-    Returns
-    -------
-    (..., 3, 3) float array
-    """
-    U, _, Vt = np.linalg.svd(C)
-    V = np.swapaxes(Vt, -1, -2)
-    Ut = np.swapaxes(U, -1, -2)
-    d = np.sign(np.linalg.det(V @ Ut))
-    d = np.where(d == 0, 1.0, d)
-    V = V.copy()
-    V[..., :, 2] *= d[..., None]
-    return V @ Ut
-
-
 @njit(cache=True)
 def max_trace_rotation(C, R):
     r"""The rotation maximising ``tr(R C)``, written into ``R`` (3, 3): Horn's quaternion form.
@@ -73,8 +49,8 @@ def max_trace_rotation(C, R):
               \cdot & \cdot & \cdot & -c_{xx}-c_{yy}+c_{zz} \end{pmatrix},
 
     so ``q`` is its eigenvector of the largest eigenvalue (cyclic Jacobi to
-    round-off): the same rotation as :func:`nearest_rotations` (det +1, also
-    for rank-deficient ``C``), without a LAPACK call per 3 x 3 matrix.
+    round-off): the Procrustes rotation of the SVD form (det +1, also for
+    rank-deficient ``C``) without a LAPACK call per 3 x 3 matrix.
 
     Parameters
     ----------
@@ -148,12 +124,18 @@ def _max_trace_rotations(C, R):
         max_trace_rotation(C[m], R[m])
 
 
-def max_trace_rotations(C):
-    """:func:`nearest_rotations` by the compiled :func:`max_trace_rotation` (the same rotations).
+def nearest_rotations(C):
+    """Rotations maximising ``tr(R C)`` (the Procrustes solution, det +1).
+
+    .. math:: C = U \\Sigma V^T \\;\\Rightarrow\\; R = V \\,\\mathrm{diag}(1, 1, \\det(V U^T))\\, U^T
+
+    computed by the compiled :func:`max_trace_rotation` (Horn's quaternion
+    form: the same rotations, without an SVD per matrix).
 
     Parameters
     ----------
     C : (..., 3, 3) float array
+        Cross-covariances ``sum_i a_i (v_i - v_c)(d_i - d_c)^T``.
 
     Returns
     -------

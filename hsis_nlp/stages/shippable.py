@@ -29,7 +29,7 @@ import numpy as np
 
 from ..bilinear import handles_given_coefficients
 from ..errors import HsisError
-from .rigid_handles import max_trace_rotations, region_rigid_fit, rigid_handles
+from .rigid_handles import nearest_rotations, region_rigid_fit, rigid_handles
 from .sparse_weights import handle_gram, solve_fixed_support, sparse_weights
 
 #: support re-choice (an add-drop swap; greedy anew at every GREEDY_EVERY-th) every this
@@ -135,11 +135,9 @@ def shippable_rig(vb, Y, handles, weights, max_influences, rigid=False, tol=1e-4
         onehot = np.zeros_like(weights)
         onehot[np.arange(N), np.argmax(weights, axis=1)] = 1.0
         X = handles_given_coefficients(onehot, vb, Y)
-    rng = np.random.default_rng(seed)
     n_sub = int(round(warmup_fraction * N))
-    warm = bool(warmup_iter) and MIN_WARMUP_VERTICES <= n_sub < N
-    if warm:
-        sub = np.sort(rng.choice(N, n_sub, replace=False))
+    if warmup_iter and MIN_WARMUP_VERTICES <= n_sub < N:
+        sub = np.sort(np.random.default_rng(seed).choice(N, n_sub, replace=False))
         # the warm-up iterations on a random subset of the vertices: the handles they find
         # start the iterations on every vertex
         X, _, _ = _alternate(vb[sub], Y[sub], X, K, rigid, warmup_iter, 0.0, swap_every,
@@ -158,8 +156,8 @@ def _extrapolated(X, Xn, alpha, rigid):
         return Xe
     R3, H = Xe.shape[0] // 4, Xe.shape[1]
     T = Xe.reshape(R3 // 3, 3, 4, H).transpose(0, 3, 1, 2)  # (P, H, 3, 4)
-    # the rotation nearest to M maximises tr(R M^T): max_trace_rotations of C = M^T
-    T[..., :3] = max_trace_rotations(np.swapaxes(T[..., :3], -1, -2))
+    # the rotation nearest to M maximises tr(R M^T): nearest_rotations of C = M^T
+    T[..., :3] = nearest_rotations(np.swapaxes(T[..., :3], -1, -2))
     return np.ascontiguousarray(T.transpose(0, 2, 3, 1)).reshape(-1, H)
 
 
@@ -171,9 +169,8 @@ def _alternate(vb, Y, X, K, rigid, max_iter, tol, swap_every, max_time, progress
     Procrustes passes), then the weights (every ``swap_every``-th iteration
     the supports re-chosen: greedy anew and one swap, or, with ``exchange``
     and no greedy selection, one exchange; each vertex keeps the best of
-    those and its current support),
-    then an extrapolated point ``X + alpha (X_new - X)`` with its weights on
-    the new supports, kept when
+    those and its current support), then an extrapolated point
+    ``X + alpha (X_new - X)`` with its weights on the new supports, kept when
     it is lower (``alpha`` grows on success, falls back on failure, as the
     alternating flat back-end's).
     """
