@@ -63,9 +63,9 @@ def main(argv=None):
     from hsis_nlp.data import data_dir
     from hsis_nlp.pipeline import STAGES, SHIPPABLE_MAX_ITER, SHIPPABLE_WARMUP_ITER, \
         SHIPPABLE_TOL, SkinInputs, StageLog, last_fit, run_stages, skin_options
-    from hsis_nlp.stages import shippable, support_qp
+    from hsis_nlp.stages import kernels, shippable
 
-    support_qp.warm()
+    kernels.load()
     git = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
                          capture_output=True, text=True).stdout.strip()
     lines = [

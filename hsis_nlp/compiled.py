@@ -82,7 +82,35 @@ class CompileError(RuntimeError):
     """The C compiler failed (its message is the error's text)."""
 
 
-def library(name, source, functions, cc=None, folder=None):
+def _paths(name, source, cc, folder, flags):
+    """The library and record paths of ``source`` built by ``cc`` with ``flags``, and the key."""
+    folder = Path(folder) if folder is not None else cache_dir()
+    key = hashlib.sha256("\n".join([
+        source, f"casadi {ca.__version__}", cc, " ".join(flags)]).encode()).hexdigest()[:20]
+    return folder / f"{name}-{key}.so", folder / f"{name}-{key}.json", key
+
+
+def is_cached(name, source, cc=None, folder=None, flags=CFLAGS):
+    """True when :func:`library` would find ``source``'s library in the cache (a file check:
+    not whether it loads).
+
+    Parameters
+    ----------
+    name, source, cc, folder, flags
+        As for :func:`library`.
+
+    Returns
+    -------
+    bool
+    """
+    cc = cc or compiler()
+    if cc is None:
+        return False
+    so, record, _ = _paths(name, source, cc, folder, flags)
+    return so.is_file() and record.is_file()
+
+
+def library(name, source, functions, cc=None, folder=None, flags=CFLAGS, loads=None):
     """The path of a compiled shared library of ``source``, from the cache or compiled now.
 
     Parameters
@@ -98,6 +126,12 @@ def library(name, source, functions, cc=None, folder=None):
         Compiler command (default :func:`compiler`).
     folder : path, optional
         Default :func:`cache_dir`.
+    flags : sequence of str
+        Compiler flags (default :data:`CFLAGS`); part of the cache key.
+    loads : callable, optional
+        ``loads(path, functions)``: True when the library at ``path`` can be
+        used (default: CasADi loads each of ``functions`` with
+        ``casadi.external``).
 
     Returns
     -------
@@ -115,16 +149,14 @@ def library(name, source, functions, cc=None, folder=None):
     cc = cc or compiler()
     if cc is None:
         raise CompileError("no C compiler found (set HSIS_CC to one)")
-    folder = Path(folder) if folder is not None else cache_dir()
-    key = hashlib.sha256("\n".join([
-        source, f"casadi {ca.__version__}", cc, " ".join(CFLAGS)]).encode()).hexdigest()[:20]
-    so = folder / f"{name}-{key}.so"
-    record = folder / f"{name}-{key}.json"
+    loads = loads or _loads
+    so, record, key = _paths(name, source, cc, folder, flags)
+    folder = so.parent
     info = {"cached": False, "seconds": 0.0, "key": key, "compiler": cc}
     if so.is_file() and record.is_file():
         try:
             meta = json.loads(record.read_text())
-            if meta.get("sha256") == file_sha256(so) and _loads(so, functions):
+            if meta.get("sha256") == file_sha256(so) and loads(so, functions):
                 info["cached"] = True
                 return so, info
         except (OSError, ValueError):
@@ -138,7 +170,7 @@ def library(name, source, functions, cc=None, folder=None):
         c_path.write_text(source)
         tmp_so = Path(tmpdir) / f"{name}.so"
         try:
-            out = subprocess.run([cc, *CFLAGS, str(c_path), "-o", str(tmp_so), "-lm"],
+            out = subprocess.run([cc, *flags, str(c_path), "-o", str(tmp_so), "-lm"],
                                  capture_output=True, text=True, timeout=COMPILE_TIMEOUT)
         except subprocess.TimeoutExpired as exc:
             raise CompileError(f"{cc} took more than {COMPILE_TIMEOUT:g} s") from exc
@@ -151,12 +183,12 @@ def library(name, source, functions, cc=None, folder=None):
         os.replace(tmp_so, so)
         tmp_record = Path(tmpdir) / "record.json"
         tmp_record.write_text(json.dumps({"sha256": digest, "casadi": ca.__version__,
-                                          "compiler": cc, "flags": list(CFLAGS)}) + "\n")
+                                          "compiler": cc, "flags": list(flags)}) + "\n")
         os.replace(tmp_record, record)
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
-    if not _loads(so, functions):
-        raise CompileError(f"the compiled library {so} does not load in CasADi")
+    if not loads(so, functions):
+        raise CompileError(f"the compiled library {so} does not load")
     info["seconds"] = time.perf_counter() - t
     return so, info
 

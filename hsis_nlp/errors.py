@@ -32,3 +32,8 @@ class OutputError(HsisError):
 
 class ExportError(RigError):
     """A rig cannot be written in an export format (glTF), or the export's arguments are bad."""
+
+
+class KernelError(HsisError):
+    """The compiled kernels of the K-sparse and rigid stages cannot be built (no C compiler,
+    or it failed)."""

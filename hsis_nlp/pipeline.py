@@ -209,6 +209,10 @@ def skin_options(**given):
     if K is not None and (isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1):
         raise HsisError(f"max_influences: expected an integer >= 1 (4 for game engines) or "
                         f"None (dense), got {K!r}")
+    if K is not None or opts.rigid:
+        from .stages import kernels
+
+        kernels.require_compiler()
     if opts.mves_rounds not in MVES_ROUNDS:
         raise HsisError(f"mves_rounds: expected one of {', '.join(MVES_ROUNDS)}, "
                         f"got {opts.mves_rounds!r}")
@@ -799,13 +803,13 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
 
 
 def _load_kernels(log):
-    """Load (or, the first time, compile) the K-sparse and rigid stages' numba kernels,
-    saying so first when numba has to compile them (about a minute)."""
+    """Load (or, the first time, compile) the K-sparse and rigid stages' kernels, saying so
+    first when they have to be compiled (a few seconds)."""
     from .stages import kernels
 
     if not kernels.cached():
-        log.say("shippable", "numba is compiling the K-sparse kernels (about a minute, once "
-                "after an install or upgrade; cached beside hsis_nlp/stages/)")
+        log.say("shippable", "compiling the K-sparse kernels (a few seconds, once after an "
+                "install or upgrade; cached under $HSIS_CACHE or ~/.cache/hsis_nlp)")
         log.flush()
     kernels.load()
 

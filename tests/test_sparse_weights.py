@@ -9,6 +9,7 @@ from hsis_nlp.backends import solve
 from hsis_nlp.errors import ProblemError
 from hsis_nlp.stages.per_vertex import homogeneous, stacked_positions
 from hsis_nlp.stages.sparse_weights import (
+    _kernel_inputs,
     drop_one, exchange_supports, greedy_supports, handle_gram, removal_scores,
     solve_on_support, sparse_weights, sparse_weights_problem, support_weights, swap_supports)
 
@@ -183,22 +184,63 @@ def test_problem_refuses_bad_supports():
         sparse_weights_problem(rest, poses, X, np.zeros((10, 2)))
 
 
-def test_warm_compiles_the_signatures_the_stage_uses():
+def test_the_kernels_refuse_arrays_they_cannot_write_in_place():
     from hsis_nlp.stages import support_qp
-    from hsis_nlp.stages.shippable import shippable_rig
 
-    support_qp.warm()
-    kernels = [support_qp.solve_supports, support_qp.screening_scores, support_qp.greedy,
-               support_qp.swap, support_qp.exchange]
-    before = [list(k.signatures) for k in kernels]
-    assert all(before)
-    rest, poses, X, vb, Y = _random_rig(N=600, P=3, H=6, seed=9)
-    dense = solve_on_support(*handle_gram(X, vb, Y), np.tile(np.arange(6), (600, 1)))
-    for rigid in (False, True):
-        shippable_rig(vb, Y, X, dense.weights, 3, rigid=rigid, max_iter=3, warmup_iter=2)
-    removal_scores(*handle_gram(X, vb, Y)[:2], dense.weights)
-    # the stage's calls found the warmed code: no second specialisation was compiled
-    assert [list(k.signatures) for k in kernels] == before
+    rest, poses, X, vb, Y = _random_rig(N=50, P=2, H=5, seed=3)
+    Q, q, c = handle_gram(X, vb, Y)
+    QT, qT, c = _kernel_inputs(Q, q, c)
+    S, U, E = support_qp.greedy(QT, qT, c, 2, 2)
+    with pytest.raises(TypeError, match="S: expected a writeable C-contiguous int64"):
+        support_qp.swap(QT, qT, c, S.astype(np.int32), U, E, 2)
+    with pytest.raises(TypeError, match="U: expected"):
+        support_qp.exchange(QT, qT, c, S, np.asfortranarray(np.tile(U, 2))[:, :2], E, 2)
+    with pytest.raises(ValueError, match="K must be in 1..5"):
+        support_qp.greedy(QT, qT, c, 6, 2)
+
+
+def test_without_a_compiler_a_shippable_run_is_refused_before_it_starts(monkeypatch, tmp_path):
+    from hsis_nlp import skin
+    from hsis_nlp.errors import KernelError
+    from hsis_nlp.stages import kernels
+
+    monkeypatch.setenv("HSIS_CACHE", str(tmp_path))  # an empty cache: nothing to load
+    monkeypatch.setenv("HSIS_CC", "none")
+    monkeypatch.setattr(kernels, "_library", None)
+    rest, poses, X, vb, Y = _random_rig(N=50, P=2, H=5, seed=3)
+    faces = np.array([[0, 1, 2]])
+    for options in ({"max_influences": 4}, {"rigid": True}):
+        with pytest.raises(KernelError, match="need a C compiler.*apt install gcc.*HSIS_CC"):
+            skin(rest, faces, poses, handles=3, progress=lambda *a: pytest.fail("work began"),
+                 **options)
+    with pytest.raises(KernelError, match="could not be built"):
+        kernels.load()
+    assert not list(tmp_path.rglob("*.so"))
+
+
+def test_a_corrupt_cached_kernel_library_is_built_again(monkeypatch, tmp_path):
+    import json
+
+    from hsis_nlp import compiled
+    from hsis_nlp.output import file_sha256
+    from hsis_nlp.stages import kernels, support_qp
+
+    monkeypatch.setenv("HSIS_CACHE", str(tmp_path))
+    monkeypatch.setattr(kernels, "_library", None)
+    assert not kernels.cached()
+    # a library that passes its checksum but does not load (never loaded in this process)
+    so, record, _ = compiled._paths("kernels", kernels.SOURCE.read_text(), compiled.compiler(),
+                                    None, kernels.FLAGS)
+    so.parent.mkdir(parents=True)
+    so.write_bytes(b"not a library")
+    record.write_text(json.dumps({"sha256": file_sha256(so)}))
+    assert kernels.cached()  # a file check: it is there
+    rest, poses, X, vb, Y = _random_rig(N=50, P=2, H=5, seed=3)
+    QT, qT, c = _kernel_inputs(*handle_gram(X, vb, Y))
+    S, U, E = support_qp.greedy(QT, qT, c, 5, 5)  # built again, then run
+    assert so.read_bytes() != b"not a library"
+    assert kernels.threads() >= 1
+    np.testing.assert_allclose(U.sum(axis=1), 1.0)
 
 
 def test_a_compile_is_said_before_it_starts_and_a_cached_load_is_not(monkeypatch):
@@ -209,7 +251,7 @@ def test_a_compile_is_said_before_it_starts_and_a_cached_load_is_not(monkeypatch
     from hsis_nlp.stages import kernels
 
     kernels.load()
-    assert kernels.cached()  # the suite compiled them: the index lists them
+    assert kernels.cached()
     out = io.StringIO()  # not a terminal: plain lines, a message held until the next one
     log = pipeline.StageLog(Progress(out, interval=0.0))
     written = []
@@ -219,4 +261,4 @@ def test_a_compile_is_said_before_it_starts_and_a_cached_load_is_not(monkeypatch
     monkeypatch.setattr(kernels, "cached", lambda: False)
     pipeline._load_kernels(log)
     # on the screen before the (long) compile starts, not with the next line after it
-    assert "numba is compiling" in written[-1]
+    assert "compiling the K-sparse kernels" in written[-1]

@@ -1,42 +1,120 @@
-"""The numba kernels of the K-sparse and rigid stages: whether numba's cache holds them, and
-loading them.
+"""The compiled kernels of the K-sparse and rigid stages: ``kernels.c`` as a loaded library.
 
-numba compiles a kernel the first time it runs after an install or a change of its source
-(about a minute for all of them) and caches it beside its module; later runs load it.
+The C source beside this module is compiled once with the system's C
+compiler (:func:`hsis_nlp.compiled.compiler`: ``$HSIS_CC``, ``cc`` or
+``gcc``), with OpenMP when the compiler has it (else the vertex loops run
+on one thread), cached as :func:`hsis_nlp.compiled.library` caches CasADi's
+generated code, and loaded with ctypes: a cached library loads in about a
+millisecond, where a JIT's runtime costs a fixed fraction of a second in
+every process. :mod:`~hsis_nlp.stages.support_qp` and
+:mod:`~hsis_nlp.stages.rigid_handles` call it through :func:`load`.
 """
 
-import numpy as np
+import ctypes
+from pathlib import Path
+
+from .. import compiled
+from ..errors import KernelError
+
+#: the C source of the kernels
+SOURCE = Path(__file__).with_name("kernels.c")
+#: compiler flags with OpenMP, and without it (a compiler that lacks OpenMP)
+FLAGS = ("-O2", "-fPIC", "-shared", "-fopenmp")
+FLAGS_SERIAL = ("-O2", "-fPIC", "-shared")
+#: the functions the library exports (name, result type, argument types)
+_P, _I = ctypes.c_void_p, ctypes.c_int64
+_SIGNATURES = {
+    "hsis_threads": (ctypes.c_int, []),
+    "hsis_solve_supports": (ctypes.c_int, [_P, _P, _P, _I, _I, _P, _P, _I, _I, _P]),
+    "hsis_screening_scores": (ctypes.c_int, [_P, _P, _I, _I, _P, _P, _I, _P]),
+    "hsis_greedy": (ctypes.c_int, [_P, _P, _P, _I, _I, _I, _I, _P, _P, _P]),
+    "hsis_swap": (_I, [_P, _P, _P, _I, _I, _I, _I, _P, _P, _P]),
+    "hsis_exchange": (_I, [_P, _P, _P, _I, _I, _I, _I, _P, _P, _P]),
+    "hsis_max_trace_rotations": (None, [_P, _P, _I]),
+    "hsis_procrustes_sweeps": (ctypes.c_int, [_P, _P, _P, _I, _I, _P, _I, _I]),
+}
+
+_library = None
 
 
-def _kernels():
-    from . import rigid_handles, support_qp
+def _open(path, functions=tuple(_SIGNATURES)):
+    """The library at ``path`` with its signatures set, or None when it lacks one."""
+    try:
+        lib = ctypes.CDLL(str(path))
+        for name in functions:
+            res, args = _SIGNATURES[name]
+            f = getattr(lib, name)
+            f.restype, f.argtypes = res, args
+    except (OSError, AttributeError):
+        return None
+    return lib
 
-    return [support_qp.solve_supports, support_qp.screening_scores, support_qp.greedy,
-            support_qp.swap, support_qp.exchange, rigid_handles._procrustes_sweeps,
-            rigid_handles._max_trace_rotations]
+
+def _loads(path, functions):
+    return _open(path, functions) is not None
 
 
 def cached():
-    """True when numba's cache holds every kernel for its current source.
+    """True when the compiled library for the current source is in the cache.
 
-    Reads numba's cache index (a private part of numba): False when that
-    cannot be read, so that a caller says "compiling" rather than nothing.
+    Returns
+    -------
+    bool
     """
-    try:
-        return all(k._cache._cache_file._load_index() for k in _kernels())
-    except Exception:
-        return False
+    if _library is not None:
+        return True
+    source = SOURCE.read_text()
+    return any(compiled.is_cached("kernels", source, flags=f) for f in (FLAGS, FLAGS_SERIAL))
+
+
+def require_compiler():
+    """Raise :class:`KernelError` when there is no C compiler to build the kernels with
+    (and no library is loaded yet): the check before a K-sparse or rigid run starts."""
+    if _library is None and not cached() and compiled.compiler() is None:
+        raise KernelError(
+            "--max-influences and --rigid need a C compiler for their kernels (built once, "
+            "then cached): install gcc (Debian/Ubuntu: apt install gcc) or set HSIS_CC to "
+            "a compiler command")
 
 
 def load():
-    """Load (the first time: compile) every kernel, on problems of two vertices and poses."""
-    from . import rigid_handles, support_qp
+    """The kernel library (the first time in a process: from the cache, or compiled now).
 
-    support_qp.warm()
-    H, P = 2, 1
-    S4 = np.zeros((4, H, 4, H))
-    S4[3, :, 3, :] = np.eye(H)
-    G3 = np.zeros((3 * P, 4, H))
-    rigid_handles._procrustes_sweeps(S4, np.zeros((4, H, 3 * P)), G3,
-                                     np.arange(H, dtype=np.int64), 1)
-    rigid_handles.nearest_rotations(np.eye(3)[None])
+    Returns
+    -------
+    ctypes.CDLL
+
+    Raises
+    ------
+    KernelError
+        No C compiler, or the compiler failed with and without OpenMP.
+    """
+    global _library
+    if _library is not None:
+        return _library
+    source = SOURCE.read_text()
+    errors = []
+    for flags in (FLAGS, FLAGS_SERIAL):
+        try:
+            path, _ = compiled.library("kernels", source, tuple(_SIGNATURES), flags=flags,
+                                       loads=_loads)
+        except compiled.CompileError as exc:
+            errors.append(f"{' '.join(flags)}: {exc}")
+            continue
+        lib = _open(path)
+        if lib is not None:
+            _library = lib
+            return lib
+        errors.append(f"{' '.join(flags)}: {path} does not load")  # pragma: no cover
+    raise KernelError("the K-sparse and rigid kernels could not be built: "
+                      + "; ".join(errors) + " (set HSIS_CC to a working C compiler)")
+
+
+def threads():
+    """The threads the kernels' vertex loops run on (1 without OpenMP).
+
+    Returns
+    -------
+    int
+    """
+    return int(load().hsis_threads())

@@ -22,25 +22,26 @@ poses) as a CasADi NLP with ``R R^T = I`` as equality constraints (and
 ``det R >= 0``), stage ``"rigid_handles"``, for IPOPT and nlopt.
 """
 
+import ctypes
+
 import casadi as ca
 import numpy as np
-from numba import njit
 
 from ..bilinear import reconstruct
 from ..errors import ProblemError
 from ..problem import Block, Problem
+from . import kernels
 from .per_vertex import homogeneous, stacked_positions
 
-#: most Jacobi sweeps of :func:`max_trace_rotation` (it converges in 3-6)
-JACOBI_SWEEPS = 30
 
+def nearest_rotations(C):
+    r"""Rotations maximising ``tr(R C)`` (the Procrustes solution, det +1).
 
-@njit(cache=True)
-def max_trace_rotation(C, R):
-    r"""The rotation maximising ``tr(R C)``, written into ``R`` (3, 3): Horn's quaternion form.
+    .. math:: C = U \Sigma V^T \;\Rightarrow\; R = V \,\mathrm{diag}(1, 1, \det(V U^T))\, U^T
 
-    With ``R = R(q)`` for a unit quaternion ``q = (w, x, y, z)``, ``tr(R C) = q^T N q``
-    for the symmetric 4 x 4 matrix
+    computed without an SVD, by Horn's quaternion form (compiled,
+    ``kernels.c``): with ``R = R(q)`` for a unit quaternion
+    ``q = (w, x, y, z)``, ``tr(R C) = q^T N q`` for the symmetric 4 x 4 matrix
 
     .. math:: N = \begin{pmatrix}
               c_{xx}+c_{yy}+c_{zz} & c_{yz}-c_{zy} & c_{zx}-c_{xz} & c_{xy}-c_{yx} \\
@@ -49,88 +50,8 @@ def max_trace_rotation(C, R):
               \cdot & \cdot & \cdot & -c_{xx}-c_{yy}+c_{zz} \end{pmatrix},
 
     so ``q`` is its eigenvector of the largest eigenvalue (cyclic Jacobi to
-    round-off): the Procrustes rotation of the SVD form (det +1, also for
-    rank-deficient ``C``) without a LAPACK call per 3 x 3 matrix.
-
-    Parameters
-    ----------
-    C : (3, 3) float array
-    R : (3, 3) float array
-        Output.
-    """
-    N = np.empty((4, 4))
-    N[0, 0] = C[0, 0] + C[1, 1] + C[2, 2]
-    N[1, 1] = C[0, 0] - C[1, 1] - C[2, 2]
-    N[2, 2] = -C[0, 0] + C[1, 1] - C[2, 2]
-    N[3, 3] = -C[0, 0] - C[1, 1] + C[2, 2]
-    N[0, 1] = N[1, 0] = C[1, 2] - C[2, 1]
-    N[0, 2] = N[2, 0] = C[2, 0] - C[0, 2]
-    N[0, 3] = N[3, 0] = C[0, 1] - C[1, 0]
-    N[1, 2] = N[2, 1] = C[0, 1] + C[1, 0]
-    N[1, 3] = N[3, 1] = C[2, 0] + C[0, 2]
-    N[2, 3] = N[3, 2] = C[1, 2] + C[2, 1]
-    V = np.eye(4)
-    for _ in range(JACOBI_SWEEPS):
-        off = 0.0
-        diag = 0.0
-        for a in range(4):
-            diag += N[a, a] * N[a, a]
-            for b in range(a + 1, 4):
-                off += N[a, b] * N[a, b]
-        if not off > 1e-30 * diag:
-            break
-        for a in range(3):
-            for b in range(a + 1, 4):
-                nab = N[a, b]
-                if nab == 0.0:
-                    continue
-                theta = (N[b, b] - N[a, a]) / (2.0 * nab)
-                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
-                c = 1.0 / np.sqrt(t * t + 1.0)
-                s = t * c
-                for k in range(4):
-                    x, y = N[k, a], N[k, b]
-                    N[k, a] = c * x - s * y
-                    N[k, b] = s * x + c * y
-                for k in range(4):
-                    x, y = N[a, k], N[b, k]
-                    N[a, k] = c * x - s * y
-                    N[b, k] = s * x + c * y
-                for k in range(4):
-                    x, y = V[k, a], V[k, b]
-                    V[k, a] = c * x - s * y
-                    V[k, b] = s * x + c * y
-    j = 0
-    for a in range(1, 4):
-        if N[a, a] > N[j, j]:
-            j = a
-    nrm = np.sqrt(V[0, j] ** 2 + V[1, j] ** 2 + V[2, j] ** 2 + V[3, j] ** 2)
-    w, x, y, z = V[0, j] / nrm, V[1, j] / nrm, V[2, j] / nrm, V[3, j] / nrm
-    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    R[0, 1] = 2.0 * (x * y - w * z)
-    R[0, 2] = 2.0 * (x * z + w * y)
-    R[1, 0] = 2.0 * (x * y + w * z)
-    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    R[1, 2] = 2.0 * (y * z - w * x)
-    R[2, 0] = 2.0 * (x * z - w * y)
-    R[2, 1] = 2.0 * (y * z + w * x)
-    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
-
-
-@njit(cache=True)
-def _max_trace_rotations(C, R):
-    """:func:`max_trace_rotation` of each of ``C`` (M, 3, 3) into ``R`` (M, 3, 3)."""
-    for m in range(C.shape[0]):
-        max_trace_rotation(C[m], R[m])
-
-
-def nearest_rotations(C):
-    """Rotations maximising ``tr(R C)`` (the Procrustes solution, det +1).
-
-    .. math:: C = U \\Sigma V^T \\;\\Rightarrow\\; R = V \\,\\mathrm{diag}(1, 1, \\det(V U^T))\\, U^T
-
-    computed by the compiled :func:`max_trace_rotation` (Horn's quaternion
-    form: the same rotations, without an SVD per matrix).
+    round-off, at most 30 sweeps): the same rotation, also for
+    rank-deficient ``C``.
 
     Parameters
     ----------
@@ -144,8 +65,12 @@ def nearest_rotations(C):
     C = np.asarray(C, dtype=float)
     Cm = np.ascontiguousarray(C.reshape(-1, 3, 3))
     R = np.empty_like(Cm)
-    _max_trace_rotations(Cm, R)
+    kernels.load().hsis_max_trace_rotations(_ptr(Cm), _ptr(R), Cm.shape[0])
     return R.reshape(C.shape)
+
+
+def _ptr(a):
+    return ctypes.c_void_p(a.ctypes.data)
 
 
 def _handle_contribution(Xh, vb_s, P):
@@ -197,49 +122,35 @@ def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None, energy=True):
     return X, float(((reconstruct(X, np.asarray(weights, float), vb) - Y) ** 2).sum())
 
 
-@njit(cache=True)
 def _procrustes_sweeps(S4, A3, G3, order, sweeps):
     """The passes of :func:`rigid_handles` over the handles, in place on ``G3`` (3P, 4, H).
 
     Handle ``h`` given the others: ``U = A_h - sum_{k != h} S_{hk} G_k^T`` (4, 3P)
     (``U = sum_i w_ih vbar_i r_i^T``, ``r_i`` the residual without handle ``h``),
     centre ``v_c = S_hh[:3, 3] / s``, ``d_c = U[3] / s`` (``s = sum_i w_ih^2``),
-    per pose ``C_p = U[:3, p] - v_c U[3, p]^T``, ``R_p`` = :func:`max_trace_rotation`
-    of ``C_p`` and ``t_p = d_{c,p} - R_p v_c``.
+    per pose ``C_p = U[:3, p] - v_c U[3, p]^T``, ``R_p`` the rotation maximising
+    ``tr(R_p C_p)`` (:func:`nearest_rotations`) and ``t_p = d_{c,p} - R_p v_c``.
+    Compiled (``kernels.c``).
+
+    Parameters
+    ----------
+    S4 : (4, H, 4, H) float array
+    A3 : (4, H, 3P) float array
+    G3 : (3P, 4, H) float64 array, C-contiguous
+        The handles; updated in place.
+    order : (n,) int array
+        Handles in the order of a pass.
+    sweeps : int
     """
-    R3 = G3.shape[0]
-    H = G3.shape[2]
-    P = R3 // 3
-    U = np.empty((4, R3))
-    C = np.empty((3, 3))
-    Rp = np.empty((3, 3))
-    vc = np.empty(3)
-    for _ in range(sweeps):
-        for h in order:
-            sa = S4[3, h, 3, h]  # sum_i w_ih^2
-            if not sa > 0:
-                continue
-            for c in range(4):
-                for r in range(R3):
-                    v = A3[c, h, r]
-                    for d in range(4):
-                        for k in range(H):
-                            if k != h:
-                                v -= S4[c, h, d, k] * G3[r, d, k]
-                    U[c, r] = v
-            for a in range(3):
-                vc[a] = S4[a, h, 3, h] / sa
-            for p in range(P):
-                for a in range(3):
-                    for b in range(3):
-                        C[a, b] = U[a, 3 * p + b] - vc[a] * U[3, 3 * p + b]
-                max_trace_rotation(C, Rp)
-                for a in range(3):
-                    t = U[3, 3 * p + a] / sa
-                    for b in range(3):
-                        G3[3 * p + a, b, h] = Rp[a, b]
-                        t -= Rp[a, b] * vc[b]
-                    G3[3 * p + a, 3, h] = t
+    S4 = np.ascontiguousarray(S4, dtype=np.float64)
+    A3 = np.ascontiguousarray(A3, dtype=np.float64)
+    order = np.ascontiguousarray(order, dtype=np.int64)
+    if not (G3.dtype == np.float64 and G3.flags.c_contiguous and G3.flags.writeable):
+        raise TypeError("G3: expected a writeable C-contiguous float64 array")
+    R3, _, H = G3.shape
+    if kernels.load().hsis_procrustes_sweeps(_ptr(S4), _ptr(A3), _ptr(G3), H, R3, _ptr(order),
+                                              order.shape[0], int(sweeps)) < 0:
+        raise MemoryError("rigid handles: the kernel could not allocate its work array")
 
 
 def _weighted_moments(vb, Y, weights):
