@@ -12,7 +12,7 @@ For each case and handle kind the dense rig is made once (``skin``'s stages
 1-5 with the options ``skin(max_influences=4, rigid=...)`` uses, so the rigid
 kind has its shorter flat), then :func:`hsis_nlp.stages.shippable.shippable_rig`
 runs once per setting from it. A setting is a dict of ``shippable_rig``
-keywords (``swap_every``, ``max_iter``, ``warmup_iter``, ``tol``) and
+keywords (``swap_every``, ``max_iter``, ``warmup_iter``, ``warmup_fraction``, ``tol``) and
 module constants of ``hsis_nlp.stages.shippable`` in capitals (``GREEDY_EVERY``,
 ``RIGID_SWEEPS``, ``N_EXACT``, ``SWAPS``, ``EXCHANGE``, ...).
 Each setting runs once per seed of the random vertex subsets (``--seeds``,
@@ -41,7 +41,7 @@ DEFAULT_SETTINGS = {
     "add-drop swaps": {"EXCHANGE": False},
     "exchanges without greedy (default)": {},
 }
-KEYWORDS = ("swap_every", "max_iter", "warmup_iter", "tol")
+KEYWORDS = ("swap_every", "max_iter", "warmup_iter", "warmup_fraction", "tol")
 
 
 def main(argv=None):
@@ -95,7 +95,7 @@ def main(argv=None):
                 fit = last_fit(values)
                 for label, setting in settings.items():
                     kw = {"swap_every": shippable.SWAP_EVERY, "max_iter": SHIPPABLE_MAX_ITER[kind],
-                          "warmup_iter": SHIPPABLE_WARMUP_ITER, "tol": SHIPPABLE_TOL}
+                          "warmup_iter": SHIPPABLE_WARMUP_ITER[kind], "tol": SHIPPABLE_TOL}
                     kw.update({k: v for k, v in setting.items() if k in KEYWORDS})
                     consts = {k: v for k, v in setting.items() if k not in KEYWORDS}
                     saved = {k: getattr(shippable, k) for k in consts}

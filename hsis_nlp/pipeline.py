@@ -94,12 +94,12 @@ STATIC_MOTION = 1e-9
 REFINE_TOL = 1e-3
 #: stopping rule of the K-sparse / rigid alternation (stages/shippable.py)
 SHIPPABLE_TOL = 1e-4
-#: its iterations on every vertex, by handle kind (``shippable_max_iter=None``): rigid rigs
-#: have a time target (Dem Bones'), affine ones gain from more (see TUNING.md)
-SHIPPABLE_MAX_ITER = {"affine": 60, "rigid": 30}
-#: warm-up iterations on a quarter of the vertices first: a lower E_RMS in less time than
-#: as many iterations on every vertex (see TUNING.md)
-SHIPPABLE_WARMUP_ITER = 40
+#: its iterations on every vertex, by handle kind (``shippable_max_iter=None``; see TUNING.md)
+SHIPPABLE_MAX_ITER = {"affine": 60, "rigid": 60}
+#: warm-up iterations on a quarter of the vertices first, by handle kind
+#: (``shippable_warmup_iter=None``): a lower E_RMS in less time than as many iterations on
+#: every vertex; rigid rigs gain more from a longer one (see TUNING.md)
+SHIPPABLE_WARMUP_ITER = {"affine": 40, "rigid": 150}
 MVES_TIME_LIMIT = 180.0
 
 
@@ -183,7 +183,7 @@ class SkinOptions:
     rigid: bool = False
     shippable_tol: float = SHIPPABLE_TOL
     shippable_max_iter: int = None
-    shippable_warmup_iter: int = SHIPPABLE_WARMUP_ITER
+    shippable_warmup_iter: int = None
 
 
 def skin_options(**given):
@@ -548,10 +548,13 @@ def shippable_stage(values, options, log):
     max_iter = options.shippable_max_iter
     if max_iter is None:
         max_iter = SHIPPABLE_MAX_ITER[kind]
+    warmup_iter = options.shippable_warmup_iter
+    if warmup_iter is None:
+        warmup_iter = SHIPPABLE_WARMUP_ITER[kind]
     res = shippable_rig(
         inp.vb, inp.Y, fit.X, fit.w, K, rigid=options.rigid, tol=options.shippable_tol,
         max_iter=max_iter,
-        warmup_iter=options.shippable_warmup_iter,
+        warmup_iter=warmup_iter,
         progress=lambda it, E: log.say("shippable", f"iteration {it}: E_RMS ~ "
                                        f"{inp.e_rms(E):.4f}") if it % 5 == 0 else None)
 
@@ -567,7 +570,7 @@ def shippable_stage(values, options, log):
         log.keep_problem(handles_problem)
     return LbsFit(res.handles, res.weights), {
         "max_influences": K, "handles": kind, "iterations": len(res.history) - 1,
-        "max_iter": max_iter,
+        "max_iter": max_iter, "warmup_iter": warmup_iter,
         "initial_energy": res.history[0], "energy": res.history[-1],
         "e_rms_history": [float(inp.e_rms(E)) for E in res.history]}
 
@@ -748,8 +751,9 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         shippable_tol, shippable_max_iter : float, int or None
             Stopping rule of that alternation (iterations on every vertex;
             None: :data:`SHIPPABLE_MAX_ITER` of the handle kind).
-        shippable_warmup_iter : int
-            Its iterations on a random quarter of the vertices first.
+        shippable_warmup_iter : int or None
+            Its iterations on a random quarter of the vertices first (None:
+            :data:`SHIPPABLE_WARMUP_ITER` of the handle kind).
 
     Returns
     -------
