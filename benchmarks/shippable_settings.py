@@ -78,7 +78,7 @@ def main(argv=None):
         "E_RMS of the stage's energy (thousandths of half the rest bounding-box diagonal), "
         f"mean and worst over the seeds {', '.join(map(str, seeds))} of the random vertex "
         "subsets, then each seed's; s: mean seconds of `shippable_rig` alone (one BLAS "
-        "thread, numba's threads); its: iterations on every vertex, per seed.",
+        "thread, the kernels on OpenMP threads); its: iterations on every vertex, per seed.",
         "",
         "| case | kind | setting | E_RMS mean | worst | per seed | s | its |",
         "|---|---|---|---|---|---|---|---|",
