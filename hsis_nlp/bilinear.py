@@ -163,6 +163,13 @@ def _augmented_gram(W, vb, Y, constants=None):
     return Ap
 
 
+def _compiled_kernels():
+    """The C kernel library (:func:`hsis_nlp.stages.kernels.available`), or None."""
+    from .stages import kernels
+
+    return kernels.available()
+
+
 def _packed_schur_solve(Ap, n, delta):
     r"""In-place batched Cholesky elimination of the first ``n-1`` pivots of packed SPD matrices.
 
@@ -177,7 +184,8 @@ def _packed_schur_solve(Ap, n, delta):
     arithmetic every pivot of ``A + delta I`` is at least ``delta`` when ``A``
     is positive semi-definite; pivots below ``delta / 2`` (round-off of a
     singular ``A``) are raised to ``delta / 2``, so the factorisation never
-    fails.
+    fails. The compiled kernel (``stages/kernels.c``) does the same per
+    vertex when it can be had; numpy's batched loop otherwise.
 
     Parameters
     ----------
@@ -200,6 +208,18 @@ def _packed_schur_solve(Ap, n, delta):
     """
     off = _packed_layout(n)[0]
     N = Ap.shape[1]
+    lib = _compiled_kernels()
+    if (lib is not None and Ap.dtype == np.float64 and Ap.flags.c_contiguous
+            and Ap.flags.writeable):
+        import ctypes
+
+        delta = np.ascontiguousarray(np.broadcast_to(delta, (N,)), dtype=np.float64)
+        ones_x_one = np.empty((n + 1, N))
+        if lib.hsis_packed_schur_solve(ctypes.c_void_p(Ap.ctypes.data), N, n,
+                                       ctypes.c_void_p(delta.ctypes.data),
+                                       ctypes.c_void_p(ones_x_one.ctypes.data)) < 0:
+            raise MemoryError("closest flat: the kernel could not allocate its work arrays")
+        return ones_x_one, Ap[off[n] - 1]
     floor = 0.5 * delta
     tmp = np.empty((max(n - 1, 1), N))
     for j in range(n - 1):

@@ -388,6 +388,7 @@ def per_vertex_stage(values, options, log):
 def closest_flat_stage(values, options, log):
     """Stage 2: the closest (H-1)-flat from the weighted-PCA start; returns its W (12P, H)."""
     inp = values["inputs"]
+    _load_kernels(log, "closest flat", required=False)  # its batched solves, else numpy's
     flat = closest_flat_problem(inp.rest_n, inp.poses_n, inp.H,
                                 initial_flat(values["per_vertex"], inp.H))
     base = options.flat_solver.partition(":")[0]
@@ -806,16 +807,20 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         return rig, report
 
 
-def _load_kernels(log):
-    """Load (or, the first time, compile) the K-sparse and rigid stages' kernels, saying so
-    first when they have to be compiled (a few seconds)."""
+def _load_kernels(log, stage="shippable", required=True):
+    """Load (or, the first time, compile) the C kernels (:mod:`hsis_nlp.stages.kernels`),
+    saying so first when they have to be compiled (a few seconds); with ``required``
+    False, a failure leaves the callers their numpy code."""
     from .stages import kernels
 
-    if not kernels.cached():
-        log.say("shippable", "compiling the K-sparse kernels (a few seconds, once after an "
-                "install or upgrade; cached under $HSIS_CACHE or ~/.cache/hsis_nlp)")
+    if kernels.would_compile():
+        log.say(stage, "compiling the C kernels (a few seconds, once after an install or "
+                "upgrade; cached under $HSIS_CACHE or ~/.cache/hsis_nlp)")
         log.flush()
-    kernels.load()
+    if required:
+        kernels.load()
+    else:
+        kernels.available()
 
 
 def _skin_auto(rest, faces, poses, target, progress, problems_out, blas_threads, **options):

@@ -35,8 +35,46 @@ def _dense_flat_coordinates(W, vb, Y, ridge=1e-12):
     return z, (r ** 2).sum(axis=1) + np.einsum("nh,nh->n", z, Mtr)
 
 
+@pytest.fixture(params=["compiled", "numpy"])
+def schur_path(request, monkeypatch):
+    """The batched solves through the C kernel, then through numpy's loop."""
+    from hsis_nlp import bilinear
+
+    if request.param == "compiled":
+        assert bilinear._compiled_kernels() is not None, "the C kernels did not build"
+    else:
+        monkeypatch.setattr(bilinear, "_compiled_kernels", lambda: None)
+    return request.param
+
+
+def test_the_compiled_and_numpy_batched_solves_agree():
+    from hsis_nlp import bilinear
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 8, 21):
+        N = 37  # not a multiple of the kernel's block of vertices
+        G = rng.standard_normal((N, n + 2, n))
+        if n > 2:
+            G[:9, :, 1] = G[:9, :, 0]  # singular blocks: the pivot floor
+        A = np.einsum("nri,nrj->nij", G, G)
+        off, rows, cols = bilinear._packed_layout(n)
+        Ap = np.ascontiguousarray(A[:, rows, cols].T)
+        delta = 1e-12 * np.trace(A, axis1=1, axis2=2) + 1e-300
+        a1, a2 = Ap.copy(), Ap.copy()
+        x1, s1 = bilinear._packed_schur_solve(a1, n, delta)
+        lib = bilinear._compiled_kernels
+        try:
+            bilinear._compiled_kernels = lambda: None
+            x2, s2 = bilinear._packed_schur_solve(a2, n, delta)
+        finally:
+            bilinear._compiled_kernels = lib
+        np.testing.assert_allclose(x1, x2, rtol=1e-13, atol=1e-13 * np.abs(x2).max())
+        np.testing.assert_allclose(s1, s2, rtol=1e-12, atol=1e-12 * np.abs(s2).max())
+        np.testing.assert_allclose(a1, a2, rtol=1e-13, atol=1e-13 * np.abs(a2).max())
+
+
 @pytest.mark.parametrize("k", [1, 2, 3, 9, 20, 40])
-def test_spd_solve_matches_numpy(k):
+def test_spd_solve_matches_numpy(k, schur_path):
     rng = np.random.default_rng(k)
     A = _spd_batch(rng, 50, k, cond=100.0)
     b = rng.standard_normal((50, k))
@@ -46,7 +84,7 @@ def test_spd_solve_matches_numpy(k):
 
 
 @pytest.mark.parametrize("k", [1, 5, 12, 30])
-def test_spd_solve_ill_conditioned_is_backward_stable(k):
+def test_spd_solve_ill_conditioned_is_backward_stable(k, schur_path):
     rng = np.random.default_rng(100 + k)
     A = _spd_batch(rng, 40, k, cond=1e12)
     b = rng.standard_normal((40, k))
@@ -61,7 +99,7 @@ def test_spd_solve_ill_conditioned_is_backward_stable(k):
     np.testing.assert_allclose(x, xr, rtol=1e-2 if k > 1 else 1e-14)
 
 
-def test_spd_solve_ridge_semantics_on_singular_matrices():
+def test_spd_solve_ridge_semantics_on_singular_matrices(schur_path):
     rng = np.random.default_rng(7)
     k = 6
     V = rng.standard_normal((30, k, 3))

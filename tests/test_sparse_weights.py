@@ -215,6 +215,12 @@ def test_without_a_compiler_a_shippable_run_is_refused_before_it_starts(monkeypa
                  **options)
     with pytest.raises(KernelError, match="could not be built"):
         kernels.load()
+    monkeypatch.setattr(kernels, "_failed", None)
+    assert kernels.available() is None and kernels._failed  # not tried again
+    assert not kernels.would_compile()
+    # the dense pipeline runs on: its flat solves fall back to numpy
+    rig, report = skin(rest, faces, poses, handles=3, refine=False)
+    assert np.isfinite(report["e_rms"])
     assert not list(tmp_path.rglob("*.so"))
 
 
@@ -251,14 +257,14 @@ def test_a_compile_is_said_before_it_starts_and_a_cached_load_is_not(monkeypatch
     from hsis_nlp.stages import kernels
 
     kernels.load()
-    assert kernels.cached()
+    assert kernels.cached() and not kernels.would_compile()
     out = io.StringIO()  # not a terminal: plain lines, a message held until the next one
     log = pipeline.StageLog(Progress(out, interval=0.0))
     written = []
     monkeypatch.setattr(kernels, "load", lambda: written.append(out.getvalue()))
     pipeline._load_kernels(log)
     assert "compiling" not in written[-1]
-    monkeypatch.setattr(kernels, "cached", lambda: False)
+    monkeypatch.setattr(kernels, "would_compile", lambda: True)
     pipeline._load_kernels(log)
     # on the screen before the (long) compile starts, not with the next line after it
-    assert "compiling the K-sparse kernels" in written[-1]
+    assert "compiling the C kernels" in written[-1]

@@ -1,11 +1,13 @@
-/* The compiled kernels of the K-sparse and rigid stages (hsis_nlp.stages.kernels builds
- * and loads this file; hsis_nlp.stages.support_qp and rigid_handles document the methods).
+/* The compiled kernels of the closest flat, the K-sparse and the rigid stages
+ * (hsis_nlp.stages.kernels builds and loads this file; hsis_nlp.bilinear,
+ * hsis_nlp.stages.support_qp and rigid_handles document the methods).
  *
  * Array layouts (all C order, float64 unless int64 is said):
  *   QT (H, H, N)  Q_i batch-last: Q_i[a, b] = QT[(a H + b) N + i]
  *   qT (H, N)     q_i[h] = qT[h N + i]
  *   S  (N, M, k) int64, U (N, M, k), E (N, M)
  *   S4 (4, H, 4, H), A3 (4, H, R3), G3 (R3, 4, H), R3 = 3P
+ *   Ap (n(n+1)/2, N) column-packed lower triangles, one matrix per column
  * Each vertex copies its Q_i and q_i into work arrays first (the QPs read them many
  * times); the vertex loops run on OpenMP threads when the library was built with it.
  */
@@ -604,4 +606,82 @@ int hsis_procrustes_sweeps(const double *S4, const double *A3, double *G3, i64 H
 #undef G3_
     free(U);
     return 0;
+}
+
+/* ---------------------------------------------------------------------------------------
+ * the closest flat: batched Cholesky elimination of packed augmented Gram matrices
+ * ------------------------------------------------------------------------------------- */
+
+/* bilinear._packed_schur_solve: per vertex (column of Ap), the first n - 1 pivots of
+ * [[A, b], [b^T, c]] + delta e e^T (A's diagonal) eliminated in place (pivots floored at
+ * delta / 2), then out (n + 1, N) = [1, x, 1] with x = -(A + delta I)^{-1} b; the Schur
+ * complement is left in Ap's last entry. VB consecutive vertices at a time: their
+ * matrices interleaved in a work array (entry t of vertex b at t VB + b), so that the
+ * reads of Ap's rows are contiguous and the innermost loops run over the vertices. */
+#define VB 8
+int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, double *out) {
+    const i64 T = n * (n + 1) / 2;
+    int failed = 0;
+#pragma omp parallel reduction(| : failed)
+    {
+        double *L = malloc(sizeof(double) * (size_t)((T + n + 3) * VB));
+        i64 *off = malloc(sizeof(i64) * (size_t)(n + 1));
+        if (!L || !off) failed = 1;
+        double *xs = L ? L + T * VB : NULL, *dl = xs ? xs + n * VB : NULL;
+        double *r = dl ? dl + VB : NULL, *fl = r ? r + VB : NULL;
+        if (off) {
+            off[0] = 0;
+            for (i64 j = 0; j < n; j++) off[j + 1] = off[j] + (n - j);
+        }
+#pragma omp for schedule(static, 8)
+        for (i64 i0 = 0; i0 < N; i0 += VB) {
+            if (!L || !off) continue;
+            const i64 nb = N - i0 < VB ? N - i0 : VB;
+            for (i64 t = 0; t < T; t++) {
+                for (i64 b = 0; b < nb; b++) L[t * VB + b] = Ap[t * N + i0 + b];
+                for (i64 b = nb; b < VB; b++) L[t * VB + b] = 0.0; /* padding: identity */
+            }
+            for (i64 b = 0; b < VB; b++) {
+                dl[b] = b < nb ? delta[i0 + b] : 1.0;
+                fl[b] = 0.5 * dl[b];
+            }
+            for (i64 b = nb; b < VB; b++)
+                for (i64 j = 0; j < n; j++) L[off[j] * VB + b] = 1.0;
+            for (i64 j = 0; j < n - 1; j++) {
+                double *col = L + off[j] * VB;
+                for (i64 b = 0; b < VB; b++) {
+                    double d = col[b] + dl[b];
+                    d = sqrt(d > fl[b] ? d : fl[b]);
+                    col[b] = d;
+                    r[b] = 1.0 / d;
+                }
+                for (i64 a = 1; a < n - j; a++)
+                    for (i64 b = 0; b < VB; b++) col[a * VB + b] *= r[b];
+                for (i64 m = j + 1; m < n; m++) {
+                    double *cm = L + off[m] * VB;
+                    const double *f = col + (m - j) * VB;
+                    for (i64 a = 0; a < n - m; a++) {
+                        const double *g = col + (m - j + a) * VB;
+                        for (i64 b = 0; b < VB; b++) cm[a * VB + b] -= f[b] * g[b];
+                    }
+                }
+            }
+            for (i64 b = 0; b < VB; b++) xs[(n - 1) * VB + b] = 1.0;
+            for (i64 j = n - 2; j >= 0; j--) {
+                const double *col = L + off[j] * VB;
+                double v[VB] = {0.0};
+                for (i64 a = 1; a < n - j; a++)
+                    for (i64 b = 0; b < VB; b++) v[b] += col[a * VB + b] * xs[(j + a) * VB + b];
+                for (i64 b = 0; b < VB; b++) xs[j * VB + b] = -(v[b] / col[b]);
+            }
+            for (i64 b = 0; b < nb; b++) out[i0 + b] = 1.0;
+            for (i64 j = 0; j < n; j++)
+                for (i64 b = 0; b < nb; b++) out[(j + 1) * N + i0 + b] = xs[j * VB + b];
+            for (i64 t = 0; t < T; t++)
+                for (i64 b = 0; b < nb; b++) Ap[t * N + i0 + b] = L[t * VB + b];
+        }
+        free(L);
+        free(off);
+    }
+    return failed ? -1 : 0;
 }

@@ -1,4 +1,5 @@
-"""The compiled kernels of the K-sparse and rigid stages: ``kernels.c`` as a loaded library.
+"""The compiled kernels of the closest flat and the K-sparse and rigid stages: ``kernels.c``
+as a loaded library.
 
 The C source beside this module is compiled once with the system's C
 compiler (:func:`hsis_nlp.compiled.compiler`: ``$HSIS_CC``, ``cc`` or
@@ -7,7 +8,9 @@ on one thread), cached as :func:`hsis_nlp.compiled.library` caches CasADi's
 generated code, and loaded with ctypes: a cached library loads in about a
 millisecond, where a JIT's runtime costs a fixed fraction of a second in
 every process. :mod:`~hsis_nlp.stages.support_qp` and
-:mod:`~hsis_nlp.stages.rigid_handles` call it through :func:`load`.
+:mod:`~hsis_nlp.stages.rigid_handles` need it (:func:`load`); the flat's
+batched solve (:func:`hsis_nlp.bilinear._packed_schur_solve`) uses it when
+it can be had and numpy otherwise (:func:`available`).
 """
 
 import ctypes
@@ -32,9 +35,12 @@ _SIGNATURES = {
     "hsis_exchange": (_I, [_P, _P, _P, _I, _I, _I, _I, _P, _P, _P]),
     "hsis_max_trace_rotations": (None, [_P, _P, _I]),
     "hsis_procrustes_sweeps": (ctypes.c_int, [_P, _P, _P, _I, _I, _P, _I, _I]),
+    "hsis_packed_schur_solve": (ctypes.c_int, [_P, _I, _I, _P, _P]),
 }
 
 _library = None
+#: why the library could not be had, once :func:`available` failed (not tried again)
+_failed = None
 
 
 def _open(path, functions=tuple(_SIGNATURES)):
@@ -65,6 +71,18 @@ def cached():
         return True
     source = SOURCE.read_text()
     return any(compiled.is_cached("kernels", source, flags=f) for f in (FLAGS, FLAGS_SERIAL))
+
+
+def would_compile():
+    """True when :func:`load` would compile the library now (none loaded or cached, a
+    compiler at hand, no failure already met).
+
+    Returns
+    -------
+    bool
+    """
+    return (_library is None and _failed is None and not cached()
+            and compiled.compiler() is not None)
 
 
 def require_compiler():
@@ -108,6 +126,26 @@ def load():
         errors.append(f"{' '.join(flags)}: {path} does not load")  # pragma: no cover
     raise KernelError("the K-sparse and rigid kernels could not be built: "
                       + "; ".join(errors) + " (set HSIS_CC to a working C compiler)")
+
+
+def available():
+    """The kernel library, or None when it cannot be built (no C compiler, or it fails):
+    for callers with a numpy fallback. A failure is not retried in this process.
+
+    Returns
+    -------
+    ctypes.CDLL or None
+    """
+    global _failed
+    if _library is not None:
+        return _library
+    if _failed is not None:
+        return None
+    try:
+        return load()
+    except KernelError as exc:
+        _failed = str(exc)
+        return None
 
 
 def threads():
