@@ -3,7 +3,7 @@
 
 Run from the repository root::
 
-    python benchmarks/shippable.py                 # the issue-12 cases and a long synthetic one
+    python benchmarks/shippable.py                 # the issue-12 cases and two long synthetic ones
     python benchmarks/shippable.py --cases cat-poses:10 --no-synthetic
 
 Every method runs in this one process, one after the other, on the same
@@ -11,8 +11,9 @@ animation (so their times are side by side in one run; the machine is shared
 and timings are noisy). E_RMS comes from :func:`hsis_nlp.evaluate` on each
 rig. Dem Bones is run as ``benchmarks/run.py`` runs it (``solve_skinning``,
 default iterations, at most 4 influences), with ``OMP_NUM_THREADS`` as this
-process has it (set to 2 here if unset). The synthetic case is a long
-sequence of varied rigid motion from :func:`hsis_nlp.synthetic.make_animation`.
+process has it (set to 2 here if unset). The synthetic cases are long
+sequences of varied motion from :func:`hsis_nlp.synthetic.make_animation`
+(rigid handles on a creature; affine handles with noise on a tube).
 Writes ``results/shippable.md`` and ``results/shippable.json``.
 """
 
@@ -33,10 +34,14 @@ import run as bench  # noqa: E402  (benchmarks/run.py: Dem Bones runner, referen
 
 #: issue-12 cases
 CASES = [("cat-poses", 10), ("cat-poses", 20), ("lion-poses", 10), ("horse-gallop", 10)]
-#: a long sequence of varied motion from the project's generator
-SYNTHETIC = {"name": "synthetic creature, 60 rigid poses", "H": 10,
-             "args": dict(n_handles=10, n_poses=60, shape="creature", affine=False,
-                          noise=0.001, seed=7)}
+#: long sequences of varied motion from the project's generator
+SYNTHETIC = [
+    {"name": "synthetic creature, 60 rigid poses", "H": 10,
+     "args": dict(n_handles=10, n_poses=60, shape="creature", affine=False, noise=0.001,
+                  seed=7)},
+    {"name": "synthetic tube, 300 affine poses", "H": 12,
+     "args": dict(n_handles=12, n_poses=300, shape="tube", affine=True, noise=0.002, seed=3)},
+]
 METHODS = [
     ("hsis dense affine", {}),
     ("hsis K=4 affine", {"max_influences": 4}),
@@ -90,9 +95,9 @@ def main(argv=None):
     for ds, H in cases:
         rest, faces, poses = load_animation(*dataset_paths(ds))
         rows += run_case(f"{ds}", rest, faces, poses, H, refs)
-    if not args.no_synthetic:
-        a = make_animation(**SYNTHETIC["args"])
-        rows += run_case(SYNTHETIC["name"], a.rest, a.faces, a.poses, SYNTHETIC["H"], refs)
+    for case in [] if args.no_synthetic else SYNTHETIC:
+        a = make_animation(**case["args"])
+        rows += run_case(case["name"], a.rest, a.faces, a.poses, case["H"], refs)
     info["loadavg_end"] = list(os.getloadavg())
     write(Path(args.out), rows, refs, info, argv if argv is not None else sys.argv[1:])
     return 0
