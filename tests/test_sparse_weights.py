@@ -268,3 +268,44 @@ def test_a_compile_is_said_before_it_starts_and_a_cached_load_is_not(monkeypatch
     pipeline._load_kernels(log)
     # on the screen before the (long) compile starts, not with the next line after it
     assert "compiling the C kernels" in written[-1]
+
+
+def test_stage4_weights_in_c_match_the_batched_numpy_solver(monkeypatch):
+    from hsis_nlp.stages import kernels
+    from hsis_nlp.stages.weights import solve_weights_gram
+
+    def both(Q, q, **kw):
+        compiled = solve_weights_gram(Q, q, **kw)
+        with monkeypatch.context() as m:
+            m.setattr(kernels, "available", lambda: None)
+            plain = solve_weights_gram(Q, q, **kw)
+        return compiled, plain
+
+    assert kernels.available() is not None
+    rng = np.random.default_rng(11)
+    for N, H in ((1, 1), (7, 2), (300, 6), (203, 17)):  # 203: a last block of 3 vertices
+        G = rng.standard_normal((N, 9, H))
+        if H > 2:
+            G[: N // 3, :, 1] = G[: N // 3, :, 0]  # singular Q_i
+        y = rng.standard_normal((N, 9)) * 2.0
+        Q, q = np.einsum("nrh,nrk->nhk", G, G), np.einsum("nrh,nr->nh", G, y)
+        for start in (None, rng.dirichlet(np.ones(H), N), rng.standard_normal((N, H))):
+            (wc, sc, dc), (wn, sn, dn) = both(Q, q, w0=start)
+            assert dc.all() and dn.all()
+            # the same errors; the same weights where Q_i is regular (the singular ones
+            # split the weight of two equal handles by round-off)
+            ec = np.einsum("nh,nhk,nk->n", wc, Q, wc) - 2 * np.einsum("nh,nh->n", q, wc)
+            en = np.einsum("nh,nhk,nk->n", wn, Q, wn) - 2 * np.einsum("nh,nh->n", q, wn)
+            np.testing.assert_allclose(ec, en, rtol=1e-10, atol=1e-10)
+            regular = slice(N // 3, None) if H > 2 else slice(None)
+            np.testing.assert_allclose(wc[regular], wn[regular], atol=1e-9)
+            assert abs(sc - sn) <= 1  # the same sweeps, but for a tie broken by round-off
+    # a sweep limit: the vertices it stops are not converged, on both paths alike
+    G = rng.standard_normal((100, 12, 10))
+    y = rng.standard_normal((100, 12))
+    Q, q = np.einsum("nrh,nrk->nhk", G, G), np.einsum("nrh,nr->nh", G, y)
+    (wc, sc, dc), (wn, sn, dn) = both(Q, q, max_sweeps=2)
+    assert sc == sn == 2 and not dc.all()
+    np.testing.assert_array_equal(dc, dn)
+    np.testing.assert_allclose(wc, wn, atol=1e-9)
+    np.testing.assert_allclose(wc.sum(axis=1), 1.0)

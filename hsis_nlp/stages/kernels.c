@@ -619,6 +619,23 @@ int hsis_procrustes_sweeps(const double *S4, const double *A3, double *G3, i64 H
  * matrices interleaved in a work array (entry t of vertex b at t VB + b), so that the
  * reads of Ap's rows are contiguous and the innermost loops run over the vertices. */
 #define VB 8
+/* y[b] -= f[b] g[b] over a block of vertices (y, f, g in different packed columns) */
+static inline void block_fnmadd(double *restrict y, const double *restrict f,
+                                const double *restrict g) {
+    for (int b = 0; b < VB; b++) y[b] -= f[b] * g[b];
+}
+
+/* y[b] *= r[b] over a block of vertices */
+static inline void block_scale(double *restrict y, const double *restrict r) {
+    for (int b = 0; b < VB; b++) y[b] *= r[b];
+}
+
+/* v[b] += f[b] g[b] over a block of vertices */
+static inline void block_fmadd(double *restrict v, const double *restrict f,
+                               const double *restrict g) {
+    for (int b = 0; b < VB; b++) v[b] += f[b] * g[b];
+}
+
 int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, double *out) {
     const i64 T = n * (n + 1) / 2;
     int failed = 0;
@@ -633,7 +650,7 @@ int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, doubl
             off[0] = 0;
             for (i64 j = 0; j < n; j++) off[j + 1] = off[j] + (n - j);
         }
-#pragma omp for schedule(static, 8)
+#pragma omp for schedule(dynamic, 4)
         for (i64 i0 = 0; i0 < N; i0 += VB) {
             if (!L || !off) continue;
             const i64 nb = N - i0 < VB ? N - i0 : VB;
@@ -655,23 +672,18 @@ int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, doubl
                     col[b] = d;
                     r[b] = 1.0 / d;
                 }
-                for (i64 a = 1; a < n - j; a++)
-                    for (i64 b = 0; b < VB; b++) col[a * VB + b] *= r[b];
+                for (i64 a = 1; a < n - j; a++) block_scale(col + a * VB, r);
                 for (i64 m = j + 1; m < n; m++) {
                     double *cm = L + off[m] * VB;
                     const double *f = col + (m - j) * VB;
-                    for (i64 a = 0; a < n - m; a++) {
-                        const double *g = col + (m - j + a) * VB;
-                        for (i64 b = 0; b < VB; b++) cm[a * VB + b] -= f[b] * g[b];
-                    }
+                    for (i64 a = 0; a < n - m; a++) block_fnmadd(cm + a * VB, f, col + (m - j + a) * VB);
                 }
             }
             for (i64 b = 0; b < VB; b++) xs[(n - 1) * VB + b] = 1.0;
             for (i64 j = n - 2; j >= 0; j--) {
                 const double *col = L + off[j] * VB;
                 double v[VB] = {0.0};
-                for (i64 a = 1; a < n - j; a++)
-                    for (i64 b = 0; b < VB; b++) v[b] += col[a * VB + b] * xs[(j + a) * VB + b];
+                for (i64 a = 1; a < n - j; a++) block_fmadd(v, col + a * VB, xs + (j + a) * VB);
                 for (i64 b = 0; b < VB; b++) xs[j * VB + b] = -(v[b] / col[b]);
             }
             for (i64 b = 0; b < nb; b++) out[i0 + b] = 1.0;
@@ -682,6 +694,227 @@ int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, doubl
         }
         free(L);
         free(off);
+    }
+    return failed ? -1 : 0;
+}
+
+/* ---------------------------------------------------------------------------------------
+ * Stage 4: the simplex QP of every vertex on all handles, VB vertices at a time
+ * ------------------------------------------------------------------------------------- */
+
+/* weights.solve_weights_gram's active-set method, VB vertices at a time in lanes (each
+ * array interleaved as entry * VB + lane, so that the factorisation and the products run
+ * over the lanes in the innermost loops). Every round, each lane's vertex takes one
+ * step: its free block solved (ridge RIDGE * mean diagonal, fixed indices on the
+ * identity); an infeasible candidate steps to the boundary and fixes the blocking index,
+ * a feasible one is taken and frees the index of the most negative multiplier, or is
+ * optimal. A lane whose vertex is done (or at max_sweeps steps, <= 0: 4 H + 10) writes it
+ * back and takes the next vertex of its chunk. U (N, H) warm starts on the simplex,
+ * overwritten with the solutions (clipped at 0); steps (N) the steps each vertex took,
+ * negated when the limit ended them first; E (N) u^T Q_i u - 2 q_i^T u at the solutions. */
+#define QP_CHUNK 256
+static void lane_load(double *Qb, double *q, double *w, char *fr, double *scale,
+                      const double *QT, const double *qT, const double *U, i64 H, i64 N,
+                      i64 i, int b) {
+    double tr = 0.0;
+    for (i64 t = 0; t < H * H; t++) Qb[t * VB + b] = QT[t * N + i];
+    for (i64 h = 0; h < H; h++) {
+        q[h * VB + b] = qT[h * N + i];
+        w[h * VB + b] = U[i * H + h];
+        fr[h * VB + b] = w[h * VB + b] > 0.0;
+        tr += Qb[(h * H + h) * VB + b];
+    }
+    scale[b] = fmax(tr / H, 1e-300);
+}
+
+static void lane_idle(double *Qb, double *q, double *w, char *fr, double *scale, i64 H,
+                      int b) {
+    for (i64 t = 0; t < H * H; t++) Qb[t * VB + b] = t % (H + 1) == 0 ? 1.0 : 0.0;
+    for (i64 h = 0; h < H; h++) {
+        q[h * VB + b] = 0.0;
+        w[h * VB + b] = 1.0 / H;
+        fr[h * VB + b] = 1;
+    }
+    scale[b] = 1.0;
+}
+
+int hsis_simplex_qps(const double *QT, const double *qT, i64 H, i64 N, i64 max_sweeps,
+                     double tol, double *U, i64 *steps, double *E) {
+    const i64 limit = max_sweeps > 0 ? max_sweeps : 4 * H + 10;
+    int failed = 0;
+#pragma omp parallel reduction(| : failed)
+    {
+        const size_t HH = (size_t)H * H * VB, H1 = (size_t)H * VB;
+        double *Qb = malloc(sizeof(double) * (2 * HH + 6 * H1 + 8 * VB));
+        char *fr = malloc((size_t)H1);
+        if (!Qb || !fr) failed = 1;
+        double *A = Qb ? Qb + HH : NULL, *q = A ? A + HH : NULL;
+        double *w = q ? q + H1 : NULL, *b0 = w ? w + H1 : NULL, *b1 = b0 ? b0 + H1 : NULL;
+        double *cand = b1 ? b1 + H1 : NULL, *g = cand ? cand + H1 : NULL;
+        double *scale = g ? g + H1 : NULL, *nu = scale ? scale + VB : NULL;
+        double *rd = nu ? nu + VB : NULL;
+        double *acc = rd ? rd + VB : NULL;
+#pragma omp for schedule(dynamic, 1)
+        for (i64 c0 = 0; c0 < N; c0 += QP_CHUNK) {
+            if (!Qb || !fr) continue;
+            const i64 c1 = N - c0 < QP_CHUNK ? N : c0 + QP_CHUNK;
+            i64 next = c0, vtx[VB], taken[VB];
+            int busy = 0;
+            for (int b = 0; b < VB; b++) {
+                if (next < c1) {
+                    vtx[b] = next++;
+                    lane_load(Qb, q, w, fr, scale, QT, qT, U, H, N, vtx[b], b);
+                    busy++;
+                } else {
+                    vtx[b] = -1;
+                    lane_idle(Qb, q, w, fr, scale, H, b);
+                }
+                taken[b] = 0;
+            }
+            while (busy) {
+                /* the free block of each lane, fixed indices on the identity */
+                for (i64 r = 0; r < H; r++) {
+                    for (i64 c = 0; c <= r; c++) {
+                        double *a = A + (r * H + c) * VB;
+                        const double *qq = Qb + (r * H + c) * VB;
+                        const char *f1 = fr + r * VB, *f2 = fr + c * VB;
+                        for (int b = 0; b < VB; b++) a[b] = (f1[b] && f2[b]) ? qq[b] : 0.0;
+                    }
+                    double *a = A + (r * H + r) * VB;
+                    const char *f1 = fr + r * VB;
+                    for (int b = 0; b < VB; b++) {
+                        a[b] += f1[b] ? RIDGE * scale[b] : 1.0;
+                        b0[r * VB + b] = f1[b] ? q[r * VB + b] : 0.0;
+                        b1[r * VB + b] = f1[b] ? 1.0 : 0.0;
+                    }
+                }
+                /* Cholesky (left-looking, lower), then L y = b and L^T x = y, two columns */
+                for (i64 j = 0; j < H; j++) {
+                    double *ajj = A + (j * H + j) * VB;
+                    for (i64 l = 0; l < j; l++) {
+                        const double *ajl = A + (j * H + l) * VB;
+                        block_fnmadd(ajj, ajl, ajl);
+                    }
+                    for (int b = 0; b < VB; b++) {
+                        ajj[b] = sqrt(fmax(ajj[b], 1e-300));
+                        rd[b] = 1.0 / ajj[b];
+                    }
+                    for (i64 r = j + 1; r < H; r++) {
+                        double *arj = A + (r * H + j) * VB;
+                        for (i64 l = 0; l < j; l++)
+                            block_fnmadd(arj, A + (r * H + l) * VB, A + (j * H + l) * VB);
+                        block_scale(arj, rd);
+                    }
+                }
+                for (int t = 0; t < 2; t++) {
+                    double *x = t ? b1 : b0;
+                    for (i64 j = 0; j < H; j++) {
+                        for (i64 l = 0; l < j; l++)
+                            block_fnmadd(x + j * VB, A + (j * H + l) * VB, x + l * VB);
+                        for (int b = 0; b < VB; b++) x[j * VB + b] /= A[(j * H + j) * VB + b];
+                    }
+                    for (i64 j = H - 1; j >= 0; j--) {
+                        for (i64 l = j + 1; l < H; l++)
+                            block_fnmadd(x + j * VB, A + (l * H + j) * VB, x + l * VB);
+                        for (int b = 0; b < VB; b++) x[j * VB + b] /= A[(j * H + j) * VB + b];
+                    }
+                }
+                for (int b = 0; b < VB; b++) {
+                    double sa = 0.0, sb = 0.0;
+                    for (i64 h = 0; h < H; h++) {
+                        sa += b0[h * VB + b];
+                        sb += b1[h * VB + b];
+                    }
+                    nu[b] = (sa - 1.0) / sb;
+                }
+                for (i64 h = 0; h < H; h++)
+                    for (int b = 0; b < VB; b++)
+                        cand[h * VB + b] = fr[h * VB + b] ? b0[h * VB + b] - nu[b] * b1[h * VB + b]
+                                                          : 0.0;
+                /* g = Q cand - q, for the feasible candidates' multipliers */
+                for (i64 h = 0; h < H; h++) {
+                    for (int b = 0; b < VB; b++) acc[b] = -q[h * VB + b];
+                    for (i64 c = 0; c < H; c++)
+                        block_fmadd(acc, Qb + (h * H + c) * VB, cand + c * VB);
+                    for (int b = 0; b < VB; b++) g[h * VB + b] = acc[b];
+                }
+                for (int b = 0; b < VB; b++) {
+                    if (vtx[b] < 0) continue;
+                    int finished = 0;
+                    taken[b]++;
+                    i64 jb = -1;
+                    double ratio = INFINITY;
+                    for (i64 h = 0; h < H; h++) {
+                        const double c = cand[h * VB + b], u = w[h * VB + b];
+                        if (fr[h * VB + b] && c < 0.0) {
+                            const double rr = u / (u - c);
+                            if (jb < 0 || rr < ratio) {
+                                ratio = rr;
+                                jb = h;
+                            }
+                        }
+                    }
+                    if (jb >= 0) { /* infeasible: step to the boundary, fix the blocking index */
+                        const double alpha = fmin(fmax(ratio, 0.0), 1.0);
+                        double tot = 0.0;
+                        for (i64 h = 0; h < H; h++) {
+                            double v = w[h * VB + b] + alpha * (cand[h * VB + b] - w[h * VB + b]);
+                            v = h == jb ? 0.0 : fmax(v, 0.0);
+                            w[h * VB + b] = v;
+                            fr[h * VB + b] = fr[h * VB + b] && v > 0.0;
+                            tot += v;
+                        }
+                        for (i64 h = 0; h < H; h++) w[h * VB + b] /= tot;
+                    } else {
+                        double gf = 0.0;
+                        int nf = 0;
+                        for (i64 h = 0; h < H; h++) {
+                            w[h * VB + b] = cand[h * VB + b];
+                            if (fr[h * VB + b]) {
+                                gf += g[h * VB + b];
+                                nf++;
+                            }
+                        }
+                        gf /= nf;
+                        i64 jr = -1;
+                        double lam = INFINITY;
+                        for (i64 h = 0; h < H; h++) {
+                            if (!fr[h * VB + b] && g[h * VB + b] - gf < lam) {
+                                lam = g[h * VB + b] - gf;
+                                jr = h;
+                            }
+                        }
+                        if (jr >= 0 && lam < -tol * scale[b])
+                            fr[jr * VB + b] = 1;
+                        else
+                            finished = 1;
+                    }
+                    if (!finished && taken[b] < limit) continue;
+                    /* this lane's vertex is done: write it back, take the next one */
+                    const i64 i = vtx[b];
+                    double e = 0.0;
+                    for (i64 h = 0; h < H; h++) U[i * H + h] = fmax(w[h * VB + b], 0.0);
+                    for (i64 h = 0; h < H; h++) {
+                        double v = -2.0 * q[h * VB + b];
+                        for (i64 c = 0; c < H; c++) v += Qb[(h * H + c) * VB + b] * U[i * H + c];
+                        e += U[i * H + h] * v;
+                    }
+                    E[i] = e;
+                    steps[i] = finished ? taken[b] : -taken[b];
+                    taken[b] = 0;
+                    if (next < c1) {
+                        vtx[b] = next++;
+                        lane_load(Qb, q, w, fr, scale, QT, qT, U, H, N, vtx[b], b);
+                    } else {
+                        vtx[b] = -1;
+                        lane_idle(Qb, q, w, fr, scale, H, b);
+                        busy--;
+                    }
+                }
+            }
+        }
+        free(Qb);
+        free(fr);
     }
     return failed ? -1 : 0;
 }

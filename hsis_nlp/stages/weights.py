@@ -15,6 +15,7 @@ import scipy.sparse as sp
 from ..bilinear import lbs_grams, vertex_blocks, vertex_matrices
 from ..errors import ProblemError
 from ..problem import Block, Problem
+from . import kernels
 from .per_vertex import homogeneous, stacked_positions
 
 
@@ -100,9 +101,10 @@ def solve_weights_lbs(X, vb, Y, w0=None, max_sweeps=None, tol=1e-12):
     sweeps, energy = 0, 0.0
     for b in vertex_blocks(N, 8 * 4 * H * H):
         Q, q, yy = lbs_grams(X, vb[b], Y[b])
-        wb, s, cb = solve_weights_gram(Q, q, None if w0 is None else w0[b], max_sweeps, tol)
+        wb, s, cb, e = _solve_gram(Q, q, None if w0 is None else w0[b], max_sweeps, tol)
         w[b], conv[b], sweeps = wb, cb, max(sweeps, s)
-        energy += _gram_energy(Q, q, yy, wb)
+        energy += (_gram_energy(Q, q, yy, wb) if e is None
+                   else float(np.maximum(e + yy, 0.0).sum()))
     return w, sweeps, conv, energy
 
 
@@ -185,6 +187,8 @@ def solve_weights_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
     right-hand sides); an infeasible candidate steps to the boundary and
     fixes the blocking index, a feasible one releases the index of the most
     negative multiplier ``g_j - \\bar g_F`` (``g = Q w - q``) or is optimal.
+    The compiled kernel (``stages/kernels.c``, eight vertices at a time) runs
+    the same sweeps when it can be had; numpy's batched loop otherwise.
 
     Parameters
     ----------
@@ -203,8 +207,15 @@ def solve_weights_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
     -------
     w : (N, H) float array
     sweeps : int
+        Sweeps taken (the most any vertex needed).
     converged : (N,) bool array
     """
+    return _solve_gram(Q, q, w0, max_sweeps, tol)[:3]
+
+
+def _solve_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
+    """:func:`solve_weights_gram`, and each vertex's ``w^T Q w - 2 q^T w`` when the compiled
+    kernel solved it (else None): (w, sweeps, converged, values)."""
     N, H = q.shape
     QT = np.ascontiguousarray(np.moveaxis(np.asarray(Q, float), 0, -1))  # (H, H, N)
     qT = np.ascontiguousarray(np.asarray(q, float).T)  # (H, N)
@@ -216,16 +227,30 @@ def solve_weights_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
         # a warm start is usually on the simplex already (the sort of the projection costs)
         if not ((w >= 0).all() and np.abs(w.sum(axis=1) - 1.0).max(initial=0.0) <= 1e-12):
             w = project_to_simplex(w)
+    max_sweeps = max_sweeps or 4 * H + 10
+    lib = kernels.available()
+    if lib is not None:
+        import ctypes
+
+        U = np.array(w, dtype=np.float64, order="C", copy=True)
+        steps = np.empty(N, np.int64)
+        E = np.empty(N)
+        if lib.hsis_simplex_qps(ctypes.c_void_p(QT.ctypes.data), ctypes.c_void_p(qT.ctypes.data),
+                                H, N, int(max_sweeps), float(tol), ctypes.c_void_p(U.ctypes.data),
+                                ctypes.c_void_p(steps.ctypes.data),
+                                ctypes.c_void_p(E.ctypes.data)) < 0:
+            raise MemoryError("weights: the kernel could not allocate its work arrays")
+        return U, int(np.abs(steps).max(initial=0)), steps > 0, E
     wT = np.ascontiguousarray(w.T)
     freeT = wT > 0
     done = np.zeros(N, bool)
-    max_sweeps = max_sweeps or 4 * H + 10
     diag = np.arange(H)
     sweeps = 0
     act = np.arange(N)
-    for sweeps in range(1, max_sweeps + 1):
+    for sweep in range(1, max_sweeps + 1):
         if act.size == 0:
             break
+        sweeps = sweep
         full = act.size == N
         Qa = QT if full else QT[:, :, act]
         qa = qT if full else qT[:, act]
@@ -280,7 +305,7 @@ def solve_weights_gram(Q, q, w0=None, max_sweeps=None, tol=1e-12):
             wT[:, act], freeT[:, act] = wn, fn
         done[act[finished]] = True
         act = act[~finished]
-    return np.maximum(wT.T, 0.0), sweeps, done
+    return np.maximum(wT.T, 0.0), sweeps, done, None
 
 
 def weights_problem(rest, poses, handles, w0=None):
