@@ -309,3 +309,50 @@ def test_stage4_weights_in_c_match_the_batched_numpy_solver(monkeypatch):
     np.testing.assert_array_equal(dc, dn)
     np.testing.assert_allclose(wc, wn, atol=1e-9)
     np.testing.assert_allclose(wc.sum(axis=1), 1.0)
+
+
+_NON_FINITE_PROBE = """
+import numpy as np
+from hsis_nlp.stages import support_qp
+rng = np.random.default_rng(0)
+N, H, K = 40, 8, 4
+A = rng.standard_normal((N, 17, H))
+QT = np.ascontiguousarray(np.einsum("nph,npg->hgn", A, A))
+y = rng.standard_normal((N, 17))
+qT = np.ascontiguousarray(np.einsum("nph,np->hn", A, y))
+c = (y * y).sum(axis=1)
+QT[:, :, 5] = np.nan  # one vertex's normal equations
+qT[:, 6] = np.inf  # another's
+c[7] = np.nan
+S, U, E = support_qp.greedy(QT, qT, c, K, 2)
+assert ((S >= 0) & (S < H)).all(), S[5:8]
+assert all(len(set(s)) == K for s in S.tolist()), S[5:8]
+support_qp.swap(QT, qT, c, S, U, E, 2)
+support_qp.exchange(QT, qT, c, S, U, E, 1)
+assert ((S >= 0) & (S < H)).all(), S[5:8]
+print("ok")
+"""
+
+
+def test_non_finite_normal_equations_leave_valid_supports_and_the_heap_intact():
+    # a vertex whose QPs are all NaN used to leave handle -1 in its support (and the C
+    # kernel wrote before its work array): run in a child, so that a crash is a failure
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _NON_FINITE_PROBE], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_the_kernels_refuse_n_exact_below_one():
+    from hsis_nlp.stages import support_qp
+
+    rest, poses, X, vb, Y = _random_rig(N=50, P=2, H=5, seed=3)
+    QT, qT, c = _kernel_inputs(*handle_gram(X, vb, Y))
+    with pytest.raises(ValueError, match="n_exact must be at least 1"):
+        support_qp.greedy(QT, qT, c, 3, 0)
+    S, U, E = support_qp.greedy(QT, qT, c, 3, 1)
+    for move in (support_qp.swap, support_qp.exchange):
+        with pytest.raises(ValueError, match="n_exact must be at least 1"):
+            move(QT, qT, c, S, U, E, 0)

@@ -262,8 +262,10 @@ static void scores(Work *w, const i64 *S, const double *u, int k, double *out) {
     }
 }
 
-/* add to S[:k] the best of its n_exact best-scored non-members (never `exclude`, when
- * >= 0); S[:k+1], u[:k+1] the best support and its weights on return; its error */
+/* add to S[:k] the best of its n_exact (>= 1) best-scored non-members (never `exclude`,
+ * when >= 0); S[:k+1], u[:k+1] the best support and its weights on return; its error.
+ * The first candidate is kept unless a later one is lower, so that a vertex whose errors
+ * are all NaN (non-finite Q_i, q_i or c_i) still gets a valid handle, never -1. */
 static double add_best(Work *w, double c, i64 *S, double *u, int k, int n_exact, i64 exclude) {
     const int H = w->H;
     double *score = w->score;
@@ -276,6 +278,7 @@ static double add_best(Work *w, double c, i64 *S, double *u, int k, int n_exact,
     int n = 0;
     for (int h = 0; h < H; h++)
         if (!member[h]) order[n++] = h;
+    if (n_exact < 1) n_exact = 1; /* the wrappers refuse it; never an empty candidate list */
     if (n_exact < n) {
         /* the n_exact best scores first (insertion sort, stable: ties keep handle order) */
         for (int a = 1; a < n; a++) {
@@ -299,7 +302,7 @@ static double add_best(Work *w, double c, i64 *S, double *u, int k, int n_exact,
         w->Sk[k] = order[a];
         w->uk[k] = 0.0;
         double e = qp(w, c, w->Sk, k + 1, w->uk);
-        if (e < best) {
+        if (a == 0 || e < best) {
             best = e;
             jb = order[a];
             memcpy(w->ub, w->uk, sizeof(double) * (k + 1));

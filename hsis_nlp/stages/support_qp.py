@@ -56,6 +56,13 @@ def _in_place(a, dtype, name):
     return a
 
 
+def _n_exact(n_exact, what):
+    n_exact = int(n_exact)
+    if n_exact < 1:
+        raise ValueError(f"{what}: n_exact must be at least 1, got {n_exact}")
+    return n_exact
+
+
 def solve_supports(QT, qT, c, S, U):
     """QPs on the supports ``S`` (N, M, k) from ``U`` (N, M, k, overwritten); errors (N, M).
 
@@ -147,10 +154,11 @@ def greedy(QT, qT, c, K, n_exact):
     K = int(K)
     if not 1 <= K <= H:
         raise ValueError(f"greedy: K must be in 1..{H}, got {K}")
+    n_exact = _n_exact(n_exact, "greedy")
     S = np.empty((N, K), np.int64)
     U = np.empty((N, K))
     E = np.empty(N)
-    _checked(kernels.load().hsis_greedy(_ptr(QT), _ptr(qT), _ptr(c), H, N, K, int(n_exact),
+    _checked(kernels.load().hsis_greedy(_ptr(QT), _ptr(qT), _ptr(c), H, N, K, n_exact,
                                         _ptr(S), _ptr(U), _ptr(E)), "greedy")
     return S, U, E
 
@@ -161,8 +169,9 @@ def _move(name, QT, qT, c, S, U, E, n_exact):
     U = _in_place(U, np.float64, "U")
     E = _in_place(E, np.float64, "E")
     H, N = qT.shape
+    n_exact = _n_exact(n_exact, name[5:])
     return int(_checked(getattr(kernels.load(), name)(
-        _ptr(QT), _ptr(qT), _ptr(c), H, N, S.shape[1], int(n_exact), _ptr(S), _ptr(U),
+        _ptr(QT), _ptr(qT), _ptr(c), H, N, S.shape[1], n_exact, _ptr(S), _ptr(U),
         _ptr(E)), name[5:]))
 
 
