@@ -356,3 +356,28 @@ def test_the_kernels_refuse_n_exact_below_one():
     for move in (support_qp.swap, support_qp.exchange):
         with pytest.raises(ValueError, match="n_exact must be at least 1"):
             move(QT, qT, c, S, U, E, 0)
+
+
+def test_the_kernels_refuse_shapes_they_would_misread():
+    # the C kernels take H and N from the arrays and index by them: a subset of the
+    # vertices' supports with every vertex's QT, or Q batch-first, gave errors of inf
+    from hsis_nlp.stages import support_qp
+
+    rest, poses, X, vb, Y = _random_rig(N=30, P=2, H=6, seed=4)
+    Q, q, c = handle_gram(X, vb, Y)
+    QT, qT, c = _kernel_inputs(Q, q, c)
+    S, U, E = support_qp.greedy(QT, qT, c, 3, 2)
+    with pytest.raises(ValueError, match=r"expected S of shape \(30, 1, 3\)"):
+        support_qp.solve_supports(QT, qT, c, S[:10, None], np.ascontiguousarray(U[:10, None]))
+    with pytest.raises(ValueError, match="batch-last"):
+        support_qp.greedy(np.ascontiguousarray(Q), qT, c, 3, 2)
+    with pytest.raises(ValueError, match="expected c of shape"):
+        support_qp.greedy(QT, qT, c[:-1], 3, 2)
+    with pytest.raises(ValueError, match="expected U of shape"):
+        support_qp.solve_supports(QT, qT, c, S[:, None], np.ones((30, 1, 2)))
+    with pytest.raises(ValueError, match="expected U of shape"):
+        support_qp.screening_scores(QT, qT, S, U[:, :2])
+    with pytest.raises(ValueError, match="outside 0..5"):
+        support_qp.swap(QT, qT, c, np.where(S == S[0, 0], 6, S), U, E, 2)
+    with pytest.raises(ValueError, match="expected E of shape"):
+        support_qp.exchange(QT, qT, c, S, U, E[:-1].copy(), 1)

@@ -56,6 +56,37 @@ def _in_place(a, dtype, name):
     return a
 
 
+def _inputs(QT, qT, c, what):
+    """``QT`` (H, H, N), ``qT`` (H, N) and ``c`` (N,) (or None) as contiguous float64, their
+    shapes checked (the kernels take H and N from them and index by them); H, N."""
+    QT, qT = _f64(QT), _f64(qT)
+    if qT.ndim != 2 or QT.shape != (qT.shape[0], *qT.shape):
+        raise ValueError(f"{what}: expected QT (H, H, N) and qT (H, N) (batch-last), got "
+                         f"{QT.shape} and {qT.shape}")
+    H, N = qT.shape
+    if c is not None:
+        c = _f64(c)
+        if c.shape != (N,):
+            raise ValueError(f"{what}: expected c of shape ({N},), got {c.shape}")
+    return QT, qT, c, H, N
+
+
+def _supports(S, shape, H, what, in_place=False):
+    """``S`` of ``shape`` (int64, C-contiguous; itself when ``in_place``), every entry a handle."""
+    S = _in_place(S, np.int64, "S") if in_place else np.ascontiguousarray(S, dtype=np.int64)
+    if S.shape != shape:
+        raise ValueError(f"{what}: expected S of shape {shape}, got {S.shape}")
+    if S.size and (S.min() < 0 or S.max() >= H):
+        raise ValueError(f"{what}: S holds handles outside 0..{H - 1}")
+    return S
+
+
+def _shaped(a, shape, name, what):
+    if a.shape != shape:
+        raise ValueError(f"{what}: expected {name} of shape {shape}, got {a.shape}")
+    return a
+
+
 def _n_exact(n_exact, what):
     n_exact = int(n_exact)
     if n_exact < 1:
@@ -82,13 +113,16 @@ def solve_supports(QT, qT, c, S, U):
     (N, M) float array
         ``e_i`` of each solution.
     """
-    QT, qT, c = _f64(QT), _f64(qT), _f64(c)
-    S = np.ascontiguousarray(S, dtype=np.int64)
-    U = _in_place(U, np.float64, "U")
-    N, M, k = S.shape
+    QT, qT, c, H, N = _inputs(QT, qT, c, "solve_supports")
+    S = np.asarray(S)
+    if S.ndim != 3:
+        raise ValueError(f"solve_supports: expected S of shape (N, M, k), got {S.shape}")
+    S = _supports(S, (N, *S.shape[1:]), H, "solve_supports")
+    U = _shaped(_in_place(U, np.float64, "U"), S.shape, "U", "solve_supports")
+    _, M, k = S.shape
     E = np.empty((N, M))
     _checked(kernels.load().hsis_solve_supports(
-        _ptr(QT), _ptr(qT), _ptr(c), QT.shape[0], N, _ptr(S), _ptr(U), M, k, _ptr(E)),
+        _ptr(QT), _ptr(qT), _ptr(c), H, N, _ptr(S), _ptr(U), M, k, _ptr(E)),
         "solve_supports")
     return E
 
@@ -117,9 +151,12 @@ def screening_scores(QT, qT, S, U):
     (N, H) float array
         Non-negative.
     """
-    QT, qT, U = _f64(QT), _f64(qT), _f64(U)
-    S = np.ascontiguousarray(S, dtype=np.int64)
-    H, N = qT.shape
+    QT, qT, _, H, N = _inputs(QT, qT, None, "screening_scores")
+    S = np.asarray(S)
+    if S.ndim != 2:
+        raise ValueError(f"screening_scores: expected S of shape (N, k), got {S.shape}")
+    S = _supports(S, (N, S.shape[1]), H, "screening_scores")
+    U = _shaped(_f64(U), S.shape, "U", "screening_scores")
     out = np.empty((N, H))
     _checked(kernels.load().hsis_screening_scores(
         _ptr(QT), _ptr(qT), H, N, _ptr(S), _ptr(U), S.shape[1], _ptr(out)), "screening_scores")
@@ -149,8 +186,7 @@ def greedy(QT, qT, c, K, n_exact):
     U : (N, K) float array
     E : (N,) float array
     """
-    QT, qT, c = _f64(QT), _f64(qT), _f64(c)
-    H, N = qT.shape
+    QT, qT, c, H, N = _inputs(QT, qT, c, "greedy")
     K = int(K)
     if not 1 <= K <= H:
         raise ValueError(f"greedy: K must be in 1..{H}, got {K}")
@@ -164,15 +200,18 @@ def greedy(QT, qT, c, K, n_exact):
 
 
 def _move(name, QT, qT, c, S, U, E, n_exact):
-    QT, qT, c = _f64(QT), _f64(qT), _f64(c)
-    S = _in_place(S, np.int64, "S")
-    U = _in_place(U, np.float64, "U")
-    E = _in_place(E, np.float64, "E")
-    H, N = qT.shape
-    n_exact = _n_exact(n_exact, name[5:])
+    what = name[5:]
+    QT, qT, c, H, N = _inputs(QT, qT, c, what)
+    S = np.asarray(S)
+    if S.ndim != 2:
+        raise ValueError(f"{what}: expected S of shape (N, K), got {S.shape}")
+    S = _supports(S, (N, S.shape[1]), H, what, in_place=True)
+    U = _shaped(_in_place(U, np.float64, "U"), S.shape, "U", what)
+    E = _shaped(_in_place(E, np.float64, "E"), (N,), "E", what)
+    n_exact = _n_exact(n_exact, what)
     return int(_checked(getattr(kernels.load(), name)(
         _ptr(QT), _ptr(qT), _ptr(c), H, N, S.shape[1], n_exact, _ptr(S), _ptr(U),
-        _ptr(E)), name[5:]))
+        _ptr(E)), what))
 
 
 def swap(QT, qT, c, S, U, E, n_exact):
