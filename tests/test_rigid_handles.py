@@ -160,3 +160,23 @@ def test_moment_form_equals_a_pass_over_the_vertices(rigid_anim):
                 T[h, p, :, 3] = dc - Rp @ vc
             ref = T.reshape(H, -1).T.copy()
     np.testing.assert_allclose(X, ref, atol=1e-10)
+
+
+def test_the_procrustes_kernel_refuses_shapes_it_would_misread():
+    from hsis_nlp.stages.rigid_handles import _procrustes_sweeps
+
+    H, P = 3, 2
+    S4 = np.zeros((4, H, 4, H))
+    S4[3, :, 3, :] = np.eye(H)
+    A3, G3 = np.zeros((4, H, 3 * P)), np.zeros((3 * P, 4, H))
+    _procrustes_sweeps(S4, A3, G3, np.arange(H), 1)  # the shapes it takes
+    with pytest.raises(ValueError, match="order holds handles outside 0..2"):
+        _procrustes_sweeps(S4, A3, G3, np.array([0, 3]), 1)
+    with pytest.raises(ValueError, match="expected S4"):
+        _procrustes_sweeps(S4[:, :2, :, :2], A3, G3, np.arange(H), 1)
+    with pytest.raises(ValueError, match="expected S4"):
+        _procrustes_sweeps(S4, A3[..., :3], G3, np.arange(H), 1)
+    with pytest.raises(ValueError, match=r"G3: expected shape \(3P, 4, H\)"):
+        _procrustes_sweeps(S4, A3, np.zeros((3 * P, 3, H)), np.arange(H), 1)
+    with pytest.raises(ValueError, match=r"expected C of shape \(..., 3, 3\)"):
+        nearest_rotations(np.eye(9).reshape(9, 9))  # 81 numbers: 9 matrices by size alone

@@ -63,6 +63,8 @@ def nearest_rotations(C):
     (..., 3, 3) float array
     """
     C = np.asarray(C, dtype=float)
+    if C.shape[-2:] != (3, 3):
+        raise ValueError(f"nearest_rotations: expected C of shape (..., 3, 3), got {C.shape}")
     Cm = np.ascontiguousarray(C.reshape(-1, 3, 3))
     R = np.empty_like(Cm)
     kernels.load().hsis_max_trace_rotations(_ptr(Cm), _ptr(R), Cm.shape[0])
@@ -147,7 +149,14 @@ def _procrustes_sweeps(S4, A3, G3, order, sweeps):
     order = np.ascontiguousarray(order, dtype=np.int64)
     if not (G3.dtype == np.float64 and G3.flags.c_contiguous and G3.flags.writeable):
         raise TypeError("G3: expected a writeable C-contiguous float64 array")
+    if G3.ndim != 3 or G3.shape[1] != 4 or G3.shape[0] % 3:
+        raise ValueError(f"G3: expected shape (3P, 4, H), got {G3.shape}")
     R3, _, H = G3.shape
+    if S4.shape != (4, H, 4, H) or A3.shape != (4, H, R3) or order.ndim != 1:
+        raise ValueError(f"rigid handles: expected S4 (4, {H}, 4, {H}), A3 (4, {H}, {R3}) and "
+                         f"order (n,), got {S4.shape}, {A3.shape} and {order.shape}")
+    if order.size and (order.min() < 0 or order.max() >= H):
+        raise ValueError(f"rigid handles: order holds handles outside 0..{H - 1}")
     if kernels.load().hsis_procrustes_sweeps(_ptr(S4), _ptr(A3), _ptr(G3), H, R3, _ptr(order),
                                               order.shape[0], int(sweeps)) < 0:
         raise MemoryError("rigid handles: the kernel could not allocate its work array")
