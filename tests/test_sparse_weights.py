@@ -381,3 +381,28 @@ def test_the_kernels_refuse_shapes_they_would_misread():
         support_qp.swap(QT, qT, c, np.where(S == S[0, 0], 6, S), U, E, 2)
     with pytest.raises(ValueError, match="expected E of shape"):
         support_qp.exchange(QT, qT, c, S, U, E[:-1].copy(), 1)
+
+
+def test_a_compiler_without_openmp_builds_once_and_then_loads_its_serial_build(
+        monkeypatch, tmp_path):
+    import os
+    import shutil
+
+    from hsis_nlp.stages import kernels
+
+    log = tmp_path / "calls.log"
+    cc = tmp_path / "cc-without-openmp"
+    cc.write_text(f"#!/bin/sh\necho \"$*\" >> {log}\n"
+                  "for a in \"$@\"; do [ \"$a\" = -fopenmp ] && exit 1; done\n"
+                  f"exec {shutil.which('gcc') or shutil.which('cc')} \"$@\"\n")
+    os.chmod(cc, 0o755)
+    monkeypatch.setenv("HSIS_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("HSIS_CC", str(cc))
+    monkeypatch.setattr(kernels, "_library", None)
+    kernels.load()
+    assert kernels.threads() == 1
+    assert len(log.read_text().splitlines()) == 2  # -fopenmp failed, then the serial build
+    monkeypatch.setattr(kernels, "_library", None)  # as a new process
+    assert not kernels.would_compile()
+    kernels.load()
+    assert len(log.read_text().splitlines()) == 2  # no compiler run: the cached serial build

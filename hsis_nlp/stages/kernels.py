@@ -113,7 +113,12 @@ def load():
         return _library
     source = SOURCE.read_text()
     errors = []
-    for flags in (FLAGS, FLAGS_SERIAL):
+    tries = (FLAGS, FLAGS_SERIAL)
+    if (compiled.is_cached("kernels", source, flags=FLAGS_SERIAL)
+            and not compiled.is_cached("kernels", source, flags=FLAGS)):
+        # a compiler without OpenMP: its serial build, not a failing OpenMP build per process
+        tries = (FLAGS_SERIAL, FLAGS)
+    for flags in tries:
         try:
             path, _ = compiled.library("kernels", source, tuple(_SIGNATURES), flags=flags,
                                        loads=_loads)
