@@ -388,7 +388,9 @@ def per_vertex_stage(values, options, log):
 def closest_flat_stage(values, options, log):
     """Stage 2: the closest (H-1)-flat from the weighted-PCA start; returns its W (12P, H)."""
     inp = values["inputs"]
-    _load_kernels(log, "closest flat", required=False)  # its batched solves, else numpy's
+    # its batched solves, else numpy's; a K-sparse or rigid run needs them later: fail here
+    _load_kernels(log, "closest flat",
+                  required=options.max_influences is not None or options.rigid)
     flat = closest_flat_problem(inp.rest_n, inp.poses_n, inp.H,
                                 initial_flat(values["per_vertex"], inp.H))
     base = options.flat_solver.partition(":")[0]
@@ -819,8 +821,8 @@ def _load_kernels(log, stage="shippable", required=True):
         log.flush()
     if required:
         kernels.load()
-    else:
-        kernels.available()
+    elif kernels.available() is None and kernels.compiled.compiler() is not None:
+        log.say(stage, f"numpy in place of the C kernels ({kernels._failed})")
 
 
 def _skin_auto(rest, faces, poses, target, progress, problems_out, blas_threads, **options):

@@ -406,3 +406,26 @@ def test_a_compiler_without_openmp_builds_once_and_then_loads_its_serial_build(
     assert not kernels.would_compile()
     kernels.load()
     assert len(log.read_text().splitlines()) == 2  # no compiler run: the cached serial build
+
+
+def test_a_failing_compiler_stops_a_shippable_run_at_the_flat_stage(monkeypatch, tmp_path):
+    from hsis_nlp import skin
+    from hsis_nlp.errors import KernelError
+    from hsis_nlp.stages import kernels
+
+    monkeypatch.setenv("HSIS_CACHE", str(tmp_path))
+    monkeypatch.setenv("HSIS_CC", "false")  # a compiler that is there and fails
+    monkeypatch.setattr(kernels, "_library", None)
+    monkeypatch.setattr(kernels, "_failed", None)
+    rest, poses, X, vb, Y = _random_rig(N=50, P=2, H=5, seed=3)
+    faces = np.array([[0, 1, 2]])
+    stages = []
+    with pytest.raises(KernelError, match="could not be built.*false failed"):
+        skin(rest, faces, poses, handles=3, max_influences=2,
+             progress=lambda stage, *a: stages.append(stage))
+    assert stages[-1] == "closest flat" and "mves" not in stages  # not after the dense rig
+    said = []
+    skin(rest, faces, poses, handles=3, refine=False,
+         progress=lambda stage, *a: said.append((stage, *a)))
+    assert any(s == "closest flat" and "numpy in place of the C kernels" in str(a)
+               for s, *a in said)
