@@ -73,6 +73,32 @@ def test_the_compiled_and_numpy_batched_solves_agree():
         np.testing.assert_allclose(a1, a2, rtol=1e-13, atol=1e-13 * np.abs(a2).max())
 
 
+def test_a_nan_pivot_gives_nan_through_both_batched_solves():
+    # the C kernel floored a NaN pivot to delta / 2 (finite garbage); numpy's keeps the NaN
+    from hsis_nlp import bilinear
+
+    rng = np.random.default_rng(6)
+    n, N = 4, 10
+    G = rng.standard_normal((N, n + 2, n))
+    A = np.einsum("nri,nrj->nij", G, G)
+    off, rows, cols = bilinear._packed_layout(n)
+    Ap = np.ascontiguousarray(A[:, rows, cols].T)
+    Ap[off[1], 3] = np.nan  # vertex 3: its A[1, 1]
+    delta = np.full(N, 1e-9)
+    assert bilinear._compiled_kernels() is not None, "the C kernels did not build"
+    x1, s1 = bilinear._packed_schur_solve(Ap.copy(), n, delta)
+    lib = bilinear._compiled_kernels
+    try:
+        bilinear._compiled_kernels = lambda: None
+        x2, s2 = bilinear._packed_schur_solve(Ap.copy(), n, delta)
+    finally:
+        bilinear._compiled_kernels = lib
+    for x, s in ((x1, s1), (x2, s2)):
+        assert np.isnan(x[1:n, 3]).all() and np.isnan(s[3])
+        assert np.isfinite(np.delete(x, 3, axis=1)).all()
+    np.testing.assert_allclose(np.delete(x1, 3, axis=1), np.delete(x2, 3, axis=1), rtol=1e-12)
+
+
 @pytest.mark.parametrize("k", [1, 2, 3, 9, 20, 40])
 def test_spd_solve_matches_numpy(k, schur_path):
     rng = np.random.default_rng(k)

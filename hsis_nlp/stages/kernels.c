@@ -671,7 +671,7 @@ int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, doubl
                 double *col = L + off[j] * VB;
                 for (i64 b = 0; b < VB; b++) {
                     double d = col[b] + dl[b];
-                    d = sqrt(d > fl[b] ? d : fl[b]);
+                    d = sqrt(d < fl[b] ? fl[b] : d); /* a NaN stays NaN, as np.maximum */
                     col[b] = d;
                     r[b] = 1.0 / d;
                 }
