@@ -180,3 +180,15 @@ def test_the_procrustes_kernel_refuses_shapes_it_would_misread():
         _procrustes_sweeps(S4, A3, np.zeros((3 * P, 3, H)), np.arange(H), 1)
     with pytest.raises(ValueError, match=r"expected C of shape \(..., 3, 3\)"):
         nearest_rotations(np.eye(9).reshape(9, 9))  # 81 numbers: 9 matrices by size alone
+
+
+def test_handles_in_any_memory_order_give_the_same_sweep(rigid_anim):
+    # the C kernel writes into G3, a view of the copy of the handles: a Fortran-ordered
+    # copy was no C-contiguous view (a TypeError; numba had taken any strides)
+    a = rigid_anim
+    vb, Y, W = homogeneous(a.rest), stacked_positions(a.poses), a.rig.weights
+    X = region_rigid_fit(vb, Y, np.argmax(W, axis=1), W.shape[1])
+    Xc, ec = rigid_handles(vb, Y, W, np.ascontiguousarray(X))
+    Xf, ef = rigid_handles(vb, Y, W, np.asfortranarray(X))
+    np.testing.assert_array_equal(Xf, Xc)
+    assert ef == ec

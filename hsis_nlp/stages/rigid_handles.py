@@ -111,7 +111,7 @@ def rigid_handles(vb, Y, weights, handles, sweeps=1, order=None, energy=True):
     N, R3 = Y.shape
     P = R3 // 3
     H = weights.shape[1]
-    X = np.array(handles, dtype=float, copy=True)
+    X = np.array(handles, dtype=float, order="C", copy=True)  # G3 below must be a view
     G3 = X.reshape(R3, 4, H)  # a view: G3[r, c, h] = X[4r + c, h]
     S4, A3 = _weighted_moments(vb, Y, weights)
     order = np.arange(H, dtype=np.int64) if order is None else np.asarray(order, np.int64)
