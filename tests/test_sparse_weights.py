@@ -429,3 +429,21 @@ def test_a_failing_compiler_stops_a_shippable_run_at_the_flat_stage(monkeypatch,
          progress=lambda stage, *a: said.append((stage, *a)))
     assert any(s == "closest flat" and "numpy in place of the C kernels" in str(a)
                for s, *a in said)
+
+
+def test_a_cache_that_cannot_be_written_leaves_the_dense_run_to_numpy(monkeypatch, tmp_path):
+    from hsis_nlp import skin
+    from hsis_nlp.errors import KernelError
+    from hsis_nlp.stages import kernels
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("HSIS_CACHE", str(blocker / "cache"))  # mkdir: NotADirectoryError
+    monkeypatch.setattr(kernels, "_library", None)
+    monkeypatch.setattr(kernels, "_failed", None)
+    rest, poses, X, vb, Y = _random_rig(N=50, P=2, H=5, seed=3)
+    faces = np.array([[0, 1, 2]])
+    rig, report = skin(rest, faces, poses, handles=3, refine=False)
+    assert np.isfinite(report["e_rms"])
+    with pytest.raises(KernelError, match="could not be built.*Not a directory"):
+        skin(rest, faces, poses, handles=3, max_influences=2)

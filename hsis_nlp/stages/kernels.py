@@ -122,7 +122,7 @@ def load():
         try:
             path, _ = compiled.library("kernels", source, tuple(_SIGNATURES), flags=flags,
                                        loads=_loads)
-        except compiled.CompileError as exc:
+        except (compiled.CompileError, OSError) as exc:  # OSError: the cache cannot be written
             errors.append(f"{' '.join(flags)}: {exc}")
             continue
         lib = _open(path)
@@ -131,7 +131,8 @@ def load():
             return lib
         errors.append(f"{' '.join(flags)}: {path} does not load")  # pragma: no cover
     raise KernelError("the K-sparse and rigid kernels could not be built: "
-                      + "; ".join(errors) + " (set HSIS_CC to a working C compiler)")
+                      + "; ".join(errors)
+                      + " (set HSIS_CC to a working C compiler, HSIS_CACHE to a writable folder)")
 
 
 def available():
