@@ -799,7 +799,7 @@ int hsis_simplex_qps(const double *QT, const double *qT, i64 H, i64 N, i64 max_s
                         block_fnmadd(ajj, ajl, ajl);
                     }
                     for (int b = 0; b < VB; b++) {
-                        ajj[b] = sqrt(fmax(ajj[b], 1e-300));
+                        ajj[b] = sqrt(ajj[b] < 1e-300 ? 1e-300 : ajj[b]); /* a NaN stays NaN */
                         rd[b] = 1.0 / ajj[b];
                     }
                     for (i64 r = j + 1; r < H; r++) {
