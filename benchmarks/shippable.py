@@ -11,7 +11,8 @@ animation (so their times are side by side in one run; the machine is shared
 and timings are noisy). E_RMS comes from :func:`hsis_nlp.evaluate` on each
 rig. Dem Bones is run as ``benchmarks/run.py`` runs it (``solve_skinning``,
 default iterations, at most 4 influences), with ``OMP_NUM_THREADS`` as this
-process has it (set to 2 here if unset). The synthetic cases are long
+process has it (set to 2 here if unset; hsis's C kernels run on as many OpenMP
+threads). The synthetic cases are long
 sequences of varied motion from :func:`hsis_nlp.synthetic.make_animation`
 (rigid handles on a creature; affine handles with noise on a tube).
 Writes ``results/shippable.md`` and ``results/shippable.json``.

@@ -20,7 +20,8 @@ matrices is a sparse loop: TUNING.md.)
 Compiled libraries are cached in :func:`cache_dir` under the SHA-256 of the
 C source, the CasADi version and the compiler command; a library is written
 under a temporary name and moved into place, and a library whose recorded
-checksum does not match, or that CasADi cannot load, is compiled again.
+checksum does not match, or that cannot be loaded (by CasADi, or by the caller's own
+check: :func:`library`'s ``loads``), is compiled again.
 The compiler is ``$HSIS_CC`` if set (empty or ``none``: never compile),
 else ``cc`` or ``gcc`` on the PATH; without one, :func:`summed_map` returns
 None and the caller evaluates the plain expression.

@@ -712,7 +712,9 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
     blas_threads : int or None
         BLAS threads while skinning (:func:`hsis_nlp.threads.limited_threads`;
         one by default: the products here are small and many, see TUNING.md).
-        None leaves BLAS alone.
+        None leaves BLAS alone. The C kernels' vertex loops run on OpenMP's
+        threads (``OMP_NUM_THREADS``, default one per core), which this does
+        not limit.
     **options
         The fields of :class:`SkinOptions`:
 

@@ -213,6 +213,10 @@ def test_without_a_compiler_a_shippable_run_is_refused_before_it_starts(monkeypa
         with pytest.raises(KernelError, match="need a C compiler.*apt install gcc.*HSIS_CC"):
             skin(rest, faces, poses, handles=3, progress=lambda *a: pytest.fail("work began"),
                  **options)
+    monkeypatch.setenv("HSIS_CC", "no-such-cc-here")
+    with pytest.raises(KernelError, match="HSIS_CC='no-such-cc-here' is not a command"):
+        kernels.require_compiler()
+    monkeypatch.setenv("HSIS_CC", "none")
     with pytest.raises(KernelError, match="could not be built"):
         kernels.load()
     monkeypatch.setattr(kernels, "_failed", None)

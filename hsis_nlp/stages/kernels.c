@@ -641,6 +641,7 @@ static inline void block_fmadd(double *restrict v, const double *restrict f,
 
 int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, double *out) {
     const i64 T = n * (n + 1) / 2;
+    if (n < 1) return 0; /* no matrices to eliminate (callers pass n >= 1) */
     int failed = 0;
 #pragma omp parallel reduction(| : failed)
     {

@@ -90,10 +90,15 @@ def require_compiler():
     """Raise :class:`KernelError` when there is no C compiler to build the kernels with
     (and no library is loaded yet): the check before a K-sparse or rigid run starts."""
     if _library is None and not cached() and compiled.compiler() is None:
+        import os
+
+        env = os.environ.get("HSIS_CC")
+        named = (f" (HSIS_CC={env!r} is not a command found on the PATH)"
+                 if env and env.strip().lower() not in ("none", "0", "no", "off") else "")
         raise KernelError(
             "--max-influences and --rigid need a C compiler for their kernels (built once, "
-            "then cached): install gcc (Debian/Ubuntu: apt install gcc) or set HSIS_CC to "
-            "a compiler command")
+            f"then cached){named}: install gcc (Debian/Ubuntu: apt install gcc) or set "
+            "HSIS_CC to a compiler command")
 
 
 def load():
