@@ -671,6 +671,12 @@ def main(argv=None):
     refs = references()
     info = machine_info()
     planned = plan(cases, methods, threads)
+    if any(_is_hsis(m) for m in methods):
+        # built once per install: not a cost of the runs timed below
+        from hsis_nlp.stages import kernels
+
+        log("C kernels " + ("ready" if kernels.available() is not None
+                            else "not built: numpy in their place"))
     log(f"{len(planned)} runs planned; writing {out_dir / name}.{{md,csv,json}} after each")
     done = []
     first_time = {}

@@ -313,6 +313,23 @@ static double add_best(Work *w, double c, i64 *S, double *u, int k, int n_exact,
     return best;
 }
 
+/* S[:k], u[:k] without their entry `drop` into So, uo (k - 1 each); weights that sum to no
+ * more than 0 are replaced by uniform ones */
+static void without(const i64 *S, const double *u, int k, int drop, i64 *So, double *uo) {
+    int m = 0;
+    double tot = 0.0;
+    for (int r = 0; r < k; r++) {
+        if (r != drop) {
+            So[m] = S[r];
+            uo[m] = u[r];
+            tot += u[r];
+            m++;
+        }
+    }
+    if (!(tot > 0.0))
+        for (int r = 0; r < k - 1; r++) uo[r] = 1.0 / (k - 1);
+}
+
 /* ---------------------------------------------------------------------------------------
  * the vertex loops (0 on success, -1 when work memory could not be had)
  * ------------------------------------------------------------------------------------- */
@@ -411,24 +428,11 @@ i64 hsis_swap(const double *QT, const double *qT, const double *c, i64 H, i64 N,
             int drop = 0;
             for (int r = 1; r < K + 1; r++)
                 if (u1[r] < u1[drop]) drop = r;
-            int m = 0;
-            double tot = 0.0;
-            for (int r = 0; r < K + 1; r++) {
-                if (r != drop) {
-                    S2[m] = S1[r];
-                    u2[m] = u1[r];
-                    tot += u1[r];
-                    m++;
-                }
-            }
-            if (!(tot > 0.0))
-                for (i64 r = 0; r < K; r++) u2[r] = 1.0 / K;
+            without(S1, u1, (int)K + 1, drop, S2, u2);
             double e2 = qp(w, c[i], S2, (int)K, u2);
             if (e2 < E[i]) {
-                for (i64 r = 0; r < K; r++) {
-                    S[i * K + r] = S2[r];
-                    U[i * K + r] = u2[r];
-                }
+                memcpy(S + i * K, S2, sizeof(i64) * K);
+                memcpy(U + i * K, u2, sizeof(double) * K);
                 E[i] = e2;
                 changed++;
             }
@@ -458,18 +462,7 @@ i64 hsis_exchange(const double *QT, const double *qT, const double *c, i64 H, i6
             double eb = E[i];
             int found = 0;
             for (i64 r = 0; r < K; r++) {
-                int m = 0;
-                double tot = 0.0;
-                for (i64 a = 0; a < K; a++) {
-                    if (a != r) {
-                        S1[m] = S[i * K + a];
-                        u1[m] = U[i * K + a];
-                        tot += U[i * K + a];
-                        m++;
-                    }
-                }
-                if (!(tot > 0.0))
-                    for (i64 a = 0; a < K - 1; a++) u1[a] = 1.0 / (K - 1);
+                without(S + i * K, U + i * K, (int)K, (int)r, S1, u1);
                 qp(w, c[i], S1, (int)K - 1, u1);
                 /* the member that left is not added back (that would be the current support) */
                 double e = add_best(w, c[i], S1, u1, (int)K - 1, (int)n_exact, S[i * K + r]);
@@ -481,10 +474,8 @@ i64 hsis_exchange(const double *QT, const double *qT, const double *c, i64 H, i6
                 }
             }
             if (found) {
-                for (i64 a = 0; a < K; a++) {
-                    S[i * K + a] = Sb[a];
-                    U[i * K + a] = wb[a];
-                }
+                memcpy(S + i * K, Sb, sizeof(i64) * K);
+                memcpy(U + i * K, wb, sizeof(double) * K);
                 E[i] = eb;
                 changed++;
             }
