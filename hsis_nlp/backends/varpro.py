@@ -20,7 +20,10 @@ use ``S`` as their metric:
 - ``method="lbfgs"`` (default): limited-memory BFGS on the reduced
   function, the initial inverse Hessian of every two-loop recursion being
   ``S^{-1}`` (so its first step is an ALS step), with a backtracking Armijo
-  line search; each iteration costs one flat solve per trial point.
+  line search; each iteration costs one flat solve per trial point (the
+  gradient only at the accepted one). The default keeps one curvature pair
+  (``memory=1``): ``S`` changes from point to point, and older pairs,
+  measured in an older metric, slowed it down (TUNING.md).
 - ``method="gauss-newton"``: Levenberg-Marquardt on the reduced problem.
   Eliminating ``z`` from the joint Gauss-Newton system leaves, on ``dG``,
   ``A(dG) = sum_i (I - Pi_i)(dG K_i) K_i^T``, ``Pi_i`` the projector on the
@@ -58,7 +61,7 @@ from ..problem import BilinearLSQ
 from ..result import Result, Status
 
 DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
-            "memory": 10, "als_warmup_iter": 150, "als_warmup_fraction": 0.25,
+            "memory": 1, "als_warmup_iter": 50, "als_warmup_fraction": 0.25,
             "warmup_min_vertices": 1000, "seed": 0, "cg_max_iter": 50, "cg_tol": 0.1,
             "lambda_init": 1e-3}
 #: the option that limits the wall time (seconds)
@@ -68,6 +71,10 @@ _INT = ("max_iter", "memory", "als_warmup_iter", "warmup_min_vertices", "seed", 
 _FLOAT = ("tol", "max_time", "als_warmup_fraction", "cg_tol", "lambda_init")
 #: relative ridge on each M_i^T M_i (as the closest-flat problem's)
 RIDGE = 1e-12
+#: a failed line search where one more ALS half-step would lower E by at most
+#: ROUNDING x sum ||y_i||^2 is convergence: E's rounding error (each vertex's energy a
+#: Schur complement, a difference of terms of size ||y_i||^2) hides any decrease left
+ROUNDING = 1e3 * np.finfo(float).eps
 #: Armijo constant and the smallest step of the backtracking line search
 ARMIJO, MIN_STEP = 1e-4, 1e-10
 
@@ -135,7 +142,7 @@ class _Point:
         Keep what the Gauss-Newton operator needs (the per-vertex ``M_i^T M_i``).
     """
 
-    def __init__(self, W, vb, Y, cst, hessian=False):
+    def __init__(self, W, vb, Y, cst, hessian=False, solved=None):
         self.W = W
         H = W.shape[1]
         self.H, self.k = H, H - 1
@@ -143,23 +150,18 @@ class _Point:
         self.B = W[:, 1:]
         self.vbT = cst.vbT
         N = vb.shape[0]
-        Ap = _augmented_gram(W, vb, Y, cst)
-        delta = RIDGE * Ap[-1] + 1e-300
+        if solved is None or (hessian and self.k):
+            solved = _solved(W, vb, Y, cst, hessian)
+        ones_z_one, energy, Minv = solved
         if hessian and self.k:
-            off, rows, cols = _packed_layout(H)
-            inner = rows < self.k
-            MtM = np.zeros((N, self.k, self.k))
-            MtM[:, rows[inner], cols[inner]] = Ap[:off[H]][inner].T
-            MtM[:, cols[inner], rows[inner]] = Ap[:off[H]][inner].T
-            MtM[:, np.arange(self.k), np.arange(self.k)] += delta[:, None]
-            self.Minv = np.linalg.inv(MtM)
-        ones_z_one, energy = _packed_schur_solve(Ap[:-1], H, delta)
-        self.energy = float(np.maximum(energy, 0.0).sum())
+            self.Minv = Minv
+        self.energy = energy
         CT = ones_z_one[:H]  # (H, N): rows [1, z]
         self.K = (cst.vbT[:, None, :] * CT[None]).reshape(4 * H, N)
         self.S = self.K @ self.K.T
-        self.res = self.G @ self.K - Y.T  # (3P, N)
-        self.g = self.project(self.res @ self.K.T)
+        # sum_i r_i K_i^T = G S - Y^T K^T, r_i = G K_i - y_i, without the (3P, N) residuals
+        # (cancellation grows as g -> 0, harmless down to tiny optimality: see TUNING.md)
+        self.g = self.project(self.G @ self.S - (self.K @ Y).T)
         S = self.S
         self.Sinv = np.linalg.inv(S + (1e-14 * np.trace(S) / S.shape[0]) * np.eye(S.shape[0]))
 
@@ -188,6 +190,27 @@ class _Point:
         Ls[:, 1:] = self.vbT[:, None, :] * s[None]
         U -= self.G @ Ls.reshape(4 * H, -1)  # (I - Pi_i) dG K_i
         return self.project(U @ self.K.T)
+
+
+def _solved(W, vb, Y, cst, hessian=False):
+    """The flat solve at ``W``: rows ``[1, z, 1]`` (H+1, N), the energy ``E`` and, with
+    ``hessian``, the inverses of the ridged ``M_i^T M_i`` (N, H-1, H-1) (else None)."""
+    H = W.shape[1]
+    k = H - 1
+    N = vb.shape[0]
+    Ap = _augmented_gram(W, vb, Y, cst)
+    delta = RIDGE * Ap[-1] + 1e-300
+    Minv = None
+    if hessian and k:  # before the Schur solve, which works in place on Ap
+        off, rows, cols = _packed_layout(H)
+        inner = rows < k
+        MtM = np.zeros((N, k, k))
+        MtM[:, rows[inner], cols[inner]] = Ap[:off[H]][inner].T
+        MtM[:, cols[inner], rows[inner]] = Ap[:off[H]][inner].T
+        MtM[:, np.arange(k), np.arange(k)] += delta[:, None]
+        Minv = np.linalg.inv(MtM)
+    ones_z_one, energy = _packed_schur_solve(Ap[:-1], H, delta)
+    return ones_z_one, float(np.maximum(energy, 0.0).sum()), Minv
 
 
 def _pcg(pt, lam, max_iter, rtol):
@@ -325,7 +348,12 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
             if theta < tol:
                 status, message = Status.SUCCESS, f"optimality {theta:.2e} < tol {tol:g}"
     except _Stop as stop:
-        status, message = Status.NUMERICAL_TROUBLE, str(stop)
+        if theta * pt.energy <= ROUNDING * float(cst.yy.sum()):
+            # the decrease one more ALS half-step would give is below what E's own
+            # evaluation (a difference of Gram terms) can show: converged to rounding
+            status, message = Status.SUCCESS, "no decrease left above the rounding level of E"
+        else:
+            status, message = Status.NUMERICAL_TROUBLE, str(stop)
     extra = f"; {ncg} CG iterations, lambda {lam:.1e}" if gn else ""
     message += f" (optimality {theta:.2e}, after {als_note}{extra})"
     seconds = time.perf_counter() - t0
@@ -366,9 +394,11 @@ def _lbfgs_step(pt, vb, Y, cst, memory, m):
     step, trials = 1.0, 0
     while True:
         trials += 1
-        new = _Point(orthonormal_flat(pt.W + step * d.reshape(pt.W.shape)), vb, Y, cst)
+        Wt = orthonormal_flat(pt.W + step * d.reshape(pt.W.shape))
+        solved = _solved(Wt, vb, Y, cst)  # the energy first: a rejected trial needs no gradient
         # E = sum ||r||^2 has gradient 2 g
-        if new.energy <= pt.energy + ARMIJO * 2.0 * step * gd:
+        if solved[1] <= pt.energy + ARMIJO * 2.0 * step * gd:
+            new = _Point(Wt, vb, Y, cst, solved=solved)
             break
         step *= 0.5
         if step < MIN_STEP:
