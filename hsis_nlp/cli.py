@@ -191,9 +191,10 @@ def _skin_options(parser):
                         "bounding-box diagonal)")
     parser.add_argument("--no-refine", action="store_true",
                         help="skip Stage 5 (the plain HSIS pipeline)")
-    parser.add_argument("--flat-solver", default="alternating",
-                        help="back-end of the closest-flat NLP: alternating (default), varpro "
-                        "(quasi-Newton / Gauss-Newton on the reduced problem), ipopt, "
+    parser.add_argument("--flat-solver", default=None,
+                        help="back-end of the closest-flat NLP: varpro (quasi-Newton / "
+                        "Gauss-Newton on the reduced problem; the default for dense rigs), "
+                        "alternating (the default with --max-influences or --rigid), ipopt, "
                         "nlopt:ALGORITHM")
     parser.add_argument("--flat-option", action="append", default=[], metavar="KEY=VALUE",
                         help="option of the flat back-end (repeatable), e.g. max_iter=400")

@@ -57,8 +57,14 @@ FLAT_DEFAULTS = {
     "alternating": {"max_iter": 10, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
                     "warmup_iter": 250},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
-    "varpro": {"max_time": 60.0},
+    # L-BFGS after a short ALS start, up to 500 iterations unless it converges first
+    # (tol on the optimality measure; see TUNING.md)
+    "varpro": {"max_time": 60.0, "als_warmup_iter": 50, "max_iter": 500},
 }
+#: the closest flat's back-end of a dense rig: variable projection (a lower flat than ALS
+#: in the same time on every shared case, results/flat-benchmark.md); of a K-sparse or
+#: rigid rig the alternating back-end, whose shorter flat those rigs were tuned on
+DENSE_FLAT_SOLVER, SHIPPABLE_FLAT_SOLVER = "varpro", "alternating"
 #: the flat of a rigid rig's dense start (``skin(rigid=True)``), over FLAT_DEFAULTS: fewer
 #: warm-up sweeps (see TUNING.md: lower K=4 rigid E_RMS on every shared case)
 RIGID_FLAT_DEFAULTS = {"alternating": {"warmup_iter": 100}}
@@ -170,7 +176,7 @@ class SkinOptions:
 
     handles: int = 10
     refine: bool = True
-    flat_solver: str = "alternating"
+    flat_solver: str = None
     flat_options: dict = None
     mves_options: dict = None
     outlier_fraction: float = 0.0
@@ -206,6 +212,9 @@ def skin_options(**given):
                             + f" (options: {', '.join(names)})")
     opts = SkinOptions(**given)
     K = opts.max_influences
+    if opts.flat_solver is None:
+        opts.flat_solver = (DENSE_FLAT_SOLVER if K is None and not opts.rigid
+                            else SHIPPABLE_FLAT_SOLVER)
     if K is not None and (isinstance(K, bool) or not isinstance(K, (int, np.integer)) or K < 1):
         raise HsisError(f"max_influences: expected an integer >= 1 (4 for game engines) or "
                         f"None (dense), got {K!r}")
@@ -414,10 +423,25 @@ def closest_flat_stage(values, options, log):
                      else "on all vertices")
             log.count("closest flat", it, total, f"E_RMS ~ {inp.e_rms(E):.4f} {where}")
         res = solve(flat, options.flat_solver, fopts, callback=cb)
+    elif base == "varpro":
+        from .backends.varpro import check_options as varpro_options
+        vo = varpro_options(fopts)
+        log.say("closest flat", f"varpro ({vo['method']}) on {flat.n} variables after "
+                f"{vo['als_warmup_iter']} ALS sweeps, up to {vo['max_iter']} iterations or "
+                f"optimality < {vo['tol']:g}")
+
+        def cb(it, E):
+            log.count("closest flat", it, int(vo["max_iter"]), f"E_RMS ~ {inp.e_rms(E):.4f}")
+        res = solve(flat, options.flat_solver, fopts, callback=cb)
     else:
         log.say("closest flat", f"{options.flat_solver} on {flat.n} variables ...")
         res = solve(flat, options.flat_solver, fopts)
-    if base == "alternating" and res.status is Status.ITERATION_LIMIT:
+    if base == "varpro" and res.status is Status.ITERATION_LIMIT:
+        # the iteration budget of the default: said with how far from stationary it stopped
+        log.say("closest flat", f"{res.iterations} iterations (the budget; "
+                f"--flat-option max_iter=N for more), optimality {res.optimality:.1e} "
+                f"(converged below {vo['tol']:g})")
+    elif base == "alternating" and res.status is Status.ITERATION_LIMIT:
         # the sweep budget is the designed stop of ALS (it has no optimality test):
         # say how fast E was still falling, so that the user can judge more sweeps
         h = [e for _, e in res.history[-6:]]
@@ -435,7 +459,9 @@ def closest_flat_stage(values, options, log):
     entry = {"initial_objective": flat.evaluate(flat.x0), **res.summary(), "e_rms": fm["e_rms"]}
     entry.pop("seconds", None)  # the solver's; the stage's is added by the runner
     done = (f"all {total} sweeps of the schedule" if base == "alternating"
-            and res.status is Status.ITERATION_LIMIT else res.status.value)
+            and res.status is Status.ITERATION_LIMIT else
+            f"converged in {res.iterations} iterations" if res.status is Status.SUCCESS
+            else res.status.value)
     if res.optimality is not None:
         done += f" (optimality {res.optimality:.1e})"
     log.say("closest flat", f"{done}, flat E_RMS "
@@ -721,9 +747,12 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         refine : bool
             Run Stage 5 (alternating refinement); False gives the plain HSIS
             pipeline.
-        flat_solver : str
-            Back-end of the closest-flat NLP: ``"alternating"`` (default,
-            chosen by measurement) or ``"ipopt"`` / ``"nlopt:..."``.
+        flat_solver : str, optional
+            Back-end of the closest-flat NLP: ``"varpro"``, ``"alternating"``,
+            ``"ipopt"`` or ``"nlopt:..."``. Default (None): ``"varpro"`` for a
+            dense rig, ``"alternating"`` for a K-sparse or rigid one
+            (:data:`DENSE_FLAT_SOLVER`, :data:`SHIPPABLE_FLAT_SOLVER`, chosen by
+            measurement).
         flat_options, mves_options : dict, optional
             Options of those back-ends.
         outlier_fraction : float

@@ -133,12 +133,24 @@ def test_sigint_during_ipopt_in_hsis_skin(animation, tmp_path):
     assert not out.exists()
 
 
+@pytest.fixture(scope="module")
+def noisy_animation(tmp_path_factory):
+    # varpro stops by itself at the rounding level of E, on the exact animation within
+    # 0.2 s: with noise and 8 handles its flat takes about 2 s on this machine
+    anim = make_animation(n_handles=8, n_poses=12, shape="creature", seed=2, noise=0.001)
+    return write_animation(tmp_path_factory.mktemp("noisy"), anim)
+
+
 @pytest.mark.slow
-def test_sigint_during_the_alternating_flat_in_hsis_skin(animation, tmp_path):
+@pytest.mark.parametrize("solver", ["alternating", "varpro"])
+def test_sigint_during_the_structured_flat_in_hsis_skin(animation, noisy_animation, tmp_path,
+                                                         solver):
     out = tmp_path / "out"
+    paths, wait = (animation, 1.0) if solver == "alternating" else (noisy_animation, 0.5)
     code, err, delay = _interrupt(
-        _skin_argv(animation, out, "--flat-option", "max_iter=100000000", "--flat-option",
-                   "tol=0", "--flat-option", "max_time=1e9"), "alternating")
+        _skin_argv(paths, out, "-H", "8" if solver == "varpro" else "5", "--flat-solver", solver,
+                   "--flat-option", "max_iter=100000000", "--flat-option", "tol=0",
+                   "--flat-option", "max_time=1e9"), solver, wait=wait)
     _assert_interrupted(code, err, delay)
     assert not out.exists()
 

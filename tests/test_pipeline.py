@@ -1,12 +1,14 @@
 """skin(): accuracy on synthetic ground truth, errors, determinism; `hsis skin` files."""
 
 import json
+import re
 
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
 from hsis_nlp import HsisError, load_rig, skin
+from hsis_nlp import pipeline
 from hsis_nlp.cli import main
 from hsis_nlp.metrics import e_rms
 from hsis_nlp.normalised import normalise_animation
@@ -70,6 +72,20 @@ def test_refinement_does_not_increase_the_error(small):
     assert "refine" not in plain["stages"]
 
 
+def test_default_flat_of_an_exact_animation_converges_without_a_warning():
+    # an exact LBS animation: varpro's line search ends at the rounding level of E, which is
+    # convergence (not numerical trouble, not a warning); a K-sparse rig keeps ALS's flat
+    anim = make_animation(n_handles=5, n_poses=6, shape="creature", seed=2)
+    _, rep = skin(anim, handles=5, refine=False, flat_options={"tol": 0})
+    flat = rep["stages"]["closest_flat"]
+    assert flat["solver"] == "varpro" and flat["status"] == "success", flat["message"]
+    assert "rounding level" in flat["message"] and flat["e_rms"] < 1e-3
+    assert not [w for w in rep["warnings"] if "closest flat" in w]
+    assert pipeline.skin_options(max_influences=4).flat_solver == "alternating"
+    assert pipeline.skin_options(rigid=True).flat_solver == "alternating"
+    assert pipeline.skin_options(flat_solver="ipopt").flat_solver == "ipopt"
+
+
 def test_varpro_flat_reports_its_convergence(small):
     lines = []
     kw = dict(handles=3, refine=False)
@@ -78,9 +94,9 @@ def test_varpro_flat_reports_its_convergence(small):
     flat = report["stages"]["closest_flat"]
     assert flat["solver"] == "varpro" and flat["status"] == "success"
     assert flat["optimality"] < 1e-10 and flat["options"]["tol"] == 1e-10
-    assert any(m.startswith("success (optimality") for m in lines), lines
-    # at least as low a flat as the default's sweep budget
-    _, als = skin(small, **kw)
+    assert any(re.match(r"converged in \d+ iterations \(optimality", m) for m in lines), lines
+    # at least as low a flat as ALS's default sweep budget
+    _, als = skin(small, flat_solver="alternating", **kw)
     assert report["flat_lower_bound_e_rms"] <= als["flat_lower_bound_e_rms"] + 1e-9
     assert "optimality" not in als["stages"]["closest_flat"]
 
@@ -277,9 +293,14 @@ def test_a_stage_added_to_the_sequence_is_run_and_reported(small):
 
 
 @pytest.mark.parametrize("kw,pattern", [
-    (dict(flat_options={"max_itr": 400}), r"alternating: unknown option 'max_itr'; did you mean "
-                                          r"'max_iter'\?"),
-    (dict(flat_options={"max_iter": "abc"}), "alternating: option max_iter must be an integer"),
+    (dict(flat_solver="alternating", flat_options={"max_itr": 400}),
+     r"alternating: unknown option 'max_itr'; did you mean 'max_iter'\?"),
+    (dict(flat_solver="alternating", flat_options={"max_iter": "abc"}),
+     "alternating: option max_iter must be an integer"),
+    # the default flat back-end of a dense rig
+    (dict(flat_options={"memroy": 2}), r"varpro: unknown option 'memroy'; did you mean "
+                                       r"'memory'\?"),
+    (dict(flat_options={"max_iter": -1}), "varpro: max_iter must be an integer >= 0"),
     (dict(flat_solver="ipopt", flat_options={"tol": "x"}), "ipopt: option tol must be a number"),
     (dict(mves_options={"mu_strategi": "adaptive"}), r"ipopt: unknown option 'mu_strategi'; "
                                                      r"did you mean 'mu_strategy'\?"),
