@@ -57,9 +57,10 @@ FLAT_DEFAULTS = {
     "alternating": {"max_iter": 10, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
                     "warmup_iter": 250},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
-    # L-BFGS after a short ALS start, up to 500 iterations unless it converges first
+    # L-BFGS after a short ALS start and L-BFGS on its subsample, up to 300 iterations on
+    # every vertex unless it converges first
     # (tol on the optimality measure; see TUNING.md)
-    "varpro": {"max_time": 60.0, "als_warmup_iter": 50, "max_iter": 500},
+    "varpro": {"max_time": 60.0, "max_iter": 300},
 }
 #: the closest flat's back-end of a dense rig: variable projection (a lower flat than ALS
 #: in the same time on every shared case, results/flat-benchmark.md); of a K-sparse or

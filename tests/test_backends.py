@@ -383,6 +383,41 @@ def test_varpro_optimality_is_the_decrease_of_one_als_half_step():
     assert (E - E_half) / E == pytest.approx(theta, rel=1e-5)
 
 
+@pytest.fixture(scope="module")
+def creature_flat():
+    """The closest-flat problem of a noisy generated creature (2663 vertices, P=8, H=6)."""
+    from hsis_nlp import pipeline
+    from hsis_nlp.stages.closest_flat import closest_flat_problem, initial_flat
+    from hsis_nlp.synthetic import make_animation
+
+    a = make_animation(n_handles=6, n_poses=8, shape="creature", seed=4, noise=0.002)
+    inp = pipeline.SkinInputs.of(a.rest, a.poses, a.faces, 6)
+    pv, _ = pipeline.per_vertex_stage({"inputs": inp}, pipeline.skin_options(handles=6),
+                                      pipeline.StageLog())
+    return closest_flat_problem(inp.rest_n, inp.poses_n, 6, initial_flat(pv, 6))
+
+
+def test_varpro_subsample_phase_is_reported_and_kept_only_when_it_helps(creature_flat):
+    base = {"tol": 1e-10, "warmup_min_vertices": 500}  # a quarter is 666 vertices
+    without = solve(creature_flat, "varpro", {**base, "sub_iter": 0})
+    assert "L-BFGS iterations on" not in without.message and without.ok
+    kept = solve(creature_flat, "varpro", {**base, "sub_iter": 100})
+    assert "100 L-BFGS iterations on 666 of 2663 vertices" in kept.message
+    assert "not kept" not in kept.message and kept.ok
+    assert kept.iterations < without.iterations  # fewer on every vertex after it
+    # run to its own optimum, the subsample's flat fits the other vertices worse than the
+    # ALS start: it is dropped, and the run is the one without it
+    dropped = solve(creature_flat, "varpro", {**base, "sub_iter": 400})
+    assert "(not kept: no lower on all vertices)" in dropped.message
+    assert dropped.iterations == without.iterations
+    assert dropped.objective == without.objective
+    # too few vertices for a subsample (the default minimum, 1000): no phase, as ALS's
+    small = solve(creature_flat, "varpro", {"tol": 1e-10, "sub_iter": 100})
+    assert "L-BFGS iterations on" not in small.message
+    with pytest.raises(SolverError, match="sub_iter must be an integer >= 0"):
+        solve(creature_flat, "varpro", {"sub_iter": -3})
+
+
 def test_barrier_refuses_other_stages():
     for stage in ("closest_flat", "weights"):
         with pytest.raises(SolverError, match="MVES problems only"):

@@ -31,7 +31,7 @@ def test_summary_comes_first_and_agrees_with_what_was_printed(anim):
     assert sum(stages) <= s["seconds"]["total"] + 5e-4 * len(s["seconds"])
     assert f"E_RMS {rep['e_rms']:.4f}" in s["result"]
     # solver internals are under their stage
-    assert "als_warmup_iter" in rep["stages"]["closest_flat"]["solver_options"]
+    assert "max_time" in rep["stages"]["closest_flat"]["solver_options"]
     assert "mu_strategy" in rep["stages"]["mves"]["solver_options"]["ipopt"]
     assert rep["options"]["flat_options"] == {"max_iter": 200}  # the user's, not the merged
     # the log volume printed last is the report's

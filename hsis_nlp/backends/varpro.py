@@ -44,9 +44,13 @@ Stopping rule, the optimality measure (``Result.optimality``):
 the relative decrease of ``E`` that one more ALS handle half-step would
 give at the current coordinates (zero exactly at a stationary point,
 invariant to the gauge and to the scale of the data). The solve succeeds
-when ``theta < tol``. The back-end starts with ALS sweeps on a subsample
-of the vertices (``als_warmup_iter``, ``als_warmup_fraction``), which are
-cheap and cover the first, steep part.
+when ``theta < tol``, or when a line search fails where one more ALS
+half-step would lower ``E`` by less than ``E``'s own rounding error. The
+back-end starts with ALS sweeps on a subsample of the vertices
+(``als_warmup_iter``, ``als_warmup_fraction``), which are cheap and cover
+the first, steep part, then (L-BFGS only) up to ``sub_iter`` L-BFGS
+iterations on the same subsample, each costing about that fraction of a
+full one, before the iterations on every vertex.
 """
 
 import difflib
@@ -62,12 +66,14 @@ from ..result import Result, Status
 
 DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
             "memory": 1, "als_warmup_iter": 50, "als_warmup_fraction": 0.25,
-            "warmup_min_vertices": 1000, "seed": 0, "cg_max_iter": 50, "cg_tol": 0.1,
+            "warmup_min_vertices": 1000, "seed": 0, "sub_iter": 400, "cg_max_iter": 50,
+            "cg_tol": 0.1,
             "lambda_init": 1e-3}
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
 METHODS = ("lbfgs", "gauss-newton")
-_INT = ("max_iter", "memory", "als_warmup_iter", "warmup_min_vertices", "seed", "cg_max_iter")
+_INT = ("max_iter", "memory", "als_warmup_iter", "warmup_min_vertices", "seed", "sub_iter",
+        "cg_max_iter")
 _FLOAT = ("tol", "max_time", "als_warmup_fraction", "cg_tol", "lambda_init")
 #: relative ridge on each M_i^T M_i (as the closest-flat problem's)
 RIDGE = 1e-12
@@ -269,12 +275,13 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     """Variable projection on a problem with the ``flat_bilinear_lsq`` structure.
 
     Options (:data:`DEFAULTS`): ``method`` (``"lbfgs"`` or
-    ``"gauss-newton"``), ``max_iter`` (iterations after the ALS start),
+    ``"gauss-newton"``), ``max_iter`` (iterations on every vertex),
     ``tol`` (stop when the optimality ``theta`` of the module docstring is
     below it), ``max_time`` (seconds, the ALS start included), ``memory``
     (L-BFGS pairs), ``als_warmup_iter`` / ``als_warmup_fraction`` /
     ``warmup_min_vertices`` / ``seed`` (the ALS start, as the alternating
     back-end's ``warmup_*``; 0 sweeps to start from ``x0`` itself),
+    ``sub_iter`` (L-BFGS iterations on that subsample first; 0 for none),
     ``cg_max_iter``, ``cg_tol``, ``lambda_init`` (Gauss-Newton).
     ``callback(iteration, energy)`` after every iteration.
     """
@@ -309,8 +316,17 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
             W = to_W(r.x)
             hist.append((time.perf_counter() - t0, r.objective))
         als_note = f"an ALS start ({r.message})"
-    cst = flat_constants(vb, Y)
     gn = opts["method"] == "gauss-newton"
+    sub_note = ""
+    cst = flat_constants(vb, Y)
+    if int(opts["sub_iter"]) > 0 and not gn:
+        Ws, sub_note = _subsample_phase(W, vb, Y, opts, deadline)
+        if sub_note:  # kept only if it helped the whole problem
+            Ws = orthonormal_flat(Ws)
+            if _solved(Ws, vb, Y, cst)[1] < _solved(orthonormal_flat(W), vb, Y, cst)[1]:
+                W = Ws
+            else:
+                sub_note += " (not kept: no lower on all vertices)"
     pt = _Point(orthonormal_flat(W), vb, Y, cst, hessian=gn)
     tol = float(opts["tol"])
     memory, lam, nu = [], float(opts["lambda_init"]), 2.0
@@ -355,7 +371,7 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
         else:
             status, message = Status.NUMERICAL_TROUBLE, str(stop)
     extra = f"; {ncg} CG iterations, lambda {lam:.1e}" if gn else ""
-    message += f" (optimality {theta:.2e}, after {als_note}{extra})"
+    message += f" (optimality {theta:.2e}, after {als_note}{sub_note}{extra})"
     seconds = time.perf_counter() - t0
     try:
         x = to_x(pt.W)
@@ -381,6 +397,37 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
         history=hist,
         optimality=theta,
     )
+
+
+def _subsample_phase(W, vb, Y, opts, deadline):
+    """L-BFGS on the ALS warm-up's vertex subsample from ``W``: the flat (12P, H) and a note.
+
+    The same random subsample (``als_warmup_fraction``, ``seed``) as the ALS
+    start, skipped when it has fewer than ``warmup_min_vertices`` vertices;
+    ``sub_iter`` iterations at most, fewer if its own optimality falls below
+    ``tol`` or the time runs out. Its iterations cost about the fraction of
+    the full ones and cover the long, flat valley that the full iterations
+    would otherwise crawl along.
+    """
+    N = vb.shape[0]
+    frac = float(opts["als_warmup_fraction"])
+    n_sub = int(round(frac * N))
+    if not 0 < frac < 1 or n_sub < int(opts["warmup_min_vertices"]):
+        return W, ""
+    idx = np.sort(np.random.default_rng(int(opts["seed"])).permutation(N)[:n_sub])
+    vs, Ys = vb[idx], Y[idx]
+    cs = flat_constants(vs, Ys)
+    pt = _Point(orthonormal_flat(W), vs, Ys, cs)
+    memory, it = [], 0
+    for it in range(1, int(opts["sub_iter"]) + 1):
+        if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
+            it -= 1
+            break
+        try:
+            pt, memory, _ = _lbfgs_step(pt, vs, Ys, cs, memory, int(opts["memory"]))
+        except _Stop:
+            break
+    return pt.W, f", {it} L-BFGS iterations on {n_sub} of {N} vertices"
 
 
 def _lbfgs_step(pt, vb, Y, cst, memory, m):
