@@ -1,6 +1,7 @@
 """K-sparse weights: the batched support QP, support choice, the CasADi problem."""
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -405,11 +406,14 @@ def test_a_compiler_without_openmp_builds_once_and_then_loads_its_serial_build(
     monkeypatch.setattr(kernels, "_library", None)
     kernels.load()
     assert kernels.threads() == 1
-    assert len(log.read_text().splitlines()) == 2  # -fopenmp failed, then the serial build
+    # each -fopenmp build failed (with the vector flags too, where the CPU has them), then
+    # the serial one was built
+    runs = len(kernels.variants())
+    assert len(log.read_text().splitlines()) == runs
     monkeypatch.setattr(kernels, "_library", None)  # as a new process
     assert not kernels.would_compile()
     kernels.load()
-    assert len(log.read_text().splitlines()) == 2  # no compiler run: the cached serial build
+    assert len(log.read_text().splitlines()) == runs  # no compiler run: the cached serial build
 
 
 def test_a_failing_compiler_stops_a_shippable_run_at_the_flat_stage(monkeypatch, tmp_path):
@@ -451,3 +455,18 @@ def test_a_cache_that_cannot_be_written_leaves_the_dense_run_to_numpy(monkeypatc
     assert np.isfinite(report["e_rms"])
     with pytest.raises(KernelError, match="could not be built.*Not a directory"):
         skin(rest, faces, poses, handles=3, max_influences=2)
+
+
+def test_the_vector_build_is_tried_first_only_where_the_cpu_has_it(monkeypatch):
+    from hsis_nlp.stages import kernels
+
+    monkeypatch.setattr(kernels, "_cpu_has_vector_flags", lambda: True)
+    v = kernels.variants()
+    assert v[0] == kernels.FLAGS + kernels.VECTOR_FLAGS and v[1:] == (kernels.FLAGS,
+                                                                       kernels.FLAGS_SERIAL)
+    monkeypatch.setattr(kernels, "_cpu_has_vector_flags", lambda: False)
+    assert kernels.variants() == (kernels.FLAGS, kernels.FLAGS_SERIAL)
+    # this machine's answer agrees with what its CPU lists
+    monkeypatch.undo()
+    flags = open("/proc/cpuinfo").read() if Path("/proc/cpuinfo").exists() else ""
+    assert kernels._cpu_has_vector_flags() == (" avx2" in flags and " fma" in flags)

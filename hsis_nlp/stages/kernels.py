@@ -24,6 +24,9 @@ SOURCE = Path(__file__).with_name("kernels.c")
 #: compiler flags with OpenMP, and without it (a compiler that lacks OpenMP)
 FLAGS = ("-O2", "-fPIC", "-shared", "-fopenmp")
 FLAGS_SERIAL = ("-O2", "-fPIC", "-shared")
+#: added first where the CPU has AVX2 and FMA (x86-64): the kernels' loops over blocks of
+#: vertices in 256-bit registers (see TUNING.md); the other builds stay the fallbacks
+VECTOR_FLAGS = ("-mavx2", "-mfma")
 #: the functions the library exports (name, result type, argument types)
 _P, _I = ctypes.c_void_p, ctypes.c_int64
 _SIGNATURES = {
@@ -61,6 +64,34 @@ def _loads(path, functions):
     return _open(path, functions) is not None
 
 
+def _cpu_has_vector_flags():
+    """True on an x86-64 Linux CPU that lists both ``avx2`` and ``fma`` in /proc/cpuinfo."""
+    import platform
+
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return {"avx2", "fma"} <= set(line.partition(":")[2].split())
+    except OSError:
+        pass
+    return False
+
+
+def variants():
+    """The builds to try, in order of preference: flag tuples for :func:`compiled.library`.
+
+    Returns
+    -------
+    tuple of tuple of str
+        With OpenMP and the vector flags (where the CPU has them), with OpenMP, serial.
+    """
+    base = (FLAGS, FLAGS_SERIAL)
+    return ((FLAGS + VECTOR_FLAGS,) + base) if _cpu_has_vector_flags() else base
+
+
 def cached():
     """True when the compiled library for the current source is in the cache.
 
@@ -71,7 +102,7 @@ def cached():
     if _library is not None:
         return True
     source = SOURCE.read_text()
-    return any(compiled.is_cached("kernels", source, flags=f) for f in (FLAGS, FLAGS_SERIAL))
+    return any(compiled.is_cached("kernels", source, flags=f) for f in variants())
 
 
 def would_compile():
@@ -118,11 +149,11 @@ def load():
         return _library
     source = SOURCE.read_text()
     errors = []
-    tries = (FLAGS, FLAGS_SERIAL)
-    if (compiled.is_cached("kernels", source, flags=FLAGS_SERIAL)
-            and not compiled.is_cached("kernels", source, flags=FLAGS)):
-        # a compiler without OpenMP: its serial build, not a failing OpenMP build per process
-        tries = (FLAGS_SERIAL, FLAGS)
+    # a build already cached first (e.g. the serial one of a compiler without OpenMP: not a
+    # failing OpenMP build in every process), then the others, each in order of preference
+    order = variants()
+    cached_ones = [f for f in order if compiled.is_cached("kernels", source, flags=f)]
+    tries = cached_ones + [f for f in order if f not in cached_ones]
     for flags in tries:
         try:
             path, _ = compiled.library("kernels", source, tuple(_SIGNATURES), flags=flags,
