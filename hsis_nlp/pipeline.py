@@ -461,8 +461,9 @@ def closest_flat_stage(values, options, log):
     entry.pop("seconds", None)  # the solver's; the stage's is added by the runner
     done = (f"all {total} sweeps of the schedule" if base == "alternating"
             and res.status is Status.ITERATION_LIMIT else
-            f"converged in {res.iterations} iterations" if res.status is Status.SUCCESS
-            else res.status.value)
+            f"converged in {res.iterations} iterations"
+            + (" (at the rounding level of E)" if "rounding level" in res.message else "")
+            if res.status is Status.SUCCESS else res.status.value)
     if res.optimality is not None:
         done += f" (optimality {res.optimality:.1e})"
     log.say("closest flat", f"{done}, flat E_RMS "

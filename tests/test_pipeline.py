@@ -76,8 +76,11 @@ def test_default_flat_of_an_exact_animation_converges_without_a_warning():
     # an exact LBS animation: varpro's line search ends at the rounding level of E, which is
     # convergence (not numerical trouble, not a warning); a K-sparse rig keeps ALS's flat
     anim = make_animation(n_handles=5, n_poses=6, shape="creature", seed=2)
-    _, rep = skin(anim, handles=5, refine=False, flat_options={"tol": 0})
+    said = []
+    _, rep = skin(anim, handles=5, refine=False, flat_options={"tol": 0},
+                  progress=lambda s, m: said.append(m))
     flat = rep["stages"]["closest_flat"]
+    assert any("converged in" in m and "(at the rounding level of E)" in m for m in said), said
     assert flat["solver"] == "varpro" and flat["status"] == "success", flat["message"]
     assert "rounding level" in flat["message"] and flat["e_rms"] < 1e-3
     assert not [w for w in rep["warnings"] if "closest flat" in w]
