@@ -427,9 +427,17 @@ def closest_flat_stage(values, options, log):
     elif base == "varpro":
         from .backends.varpro import check_options as varpro_options
         vo = varpro_options(fopts)
-        log.say("closest flat", f"varpro ({vo['method']}) on {flat.n} variables after "
-                f"{vo['als_warmup_iter']} ALS sweeps, up to {vo['max_iter']} iterations or "
-                f"optimality < {vo['tol']:g}")
+        N = inp.rest.shape[0]
+        n_sub = int(round(float(vo["als_warmup_fraction"]) * N))
+        sub = (0 < n_sub < N and n_sub >= max(int(vo["warmup_min_vertices"]), 4 * inp.H))
+        start = (f"{vo['als_warmup_iter']} ALS sweeps and up to {vo['sub_iter']} L-BFGS "
+                 f"iterations on {n_sub} of the {N} vertices"
+                 if sub and vo["method"] == "lbfgs" and vo["sub_iter"] else
+                 f"{vo['als_warmup_iter']} ALS sweeps on {n_sub} of the {N} vertices" if sub
+                 else "ALS sweeps on all vertices (too few for a subsample)")
+        log.say("closest flat", f"varpro ({vo['method']}) on {flat.n} variables: {start}, "
+                f"then up to {vo['max_iter']} iterations on all or until optimality < "
+                f"{vo['tol']:g} ...")
 
         def cb(it, E):
             log.count("closest flat", it, int(vo["max_iter"]), f"E_RMS ~ {inp.e_rms(E):.4f}")
@@ -461,7 +469,8 @@ def closest_flat_stage(values, options, log):
     entry.pop("seconds", None)  # the solver's; the stage's is added by the runner
     done = (f"all {total} sweeps of the schedule" if base == "alternating"
             and res.status is Status.ITERATION_LIMIT else
-            f"converged in {res.iterations} iterations"
+            (f"converged in {res.iterations} iterations" if res.iterations
+             else "converged in its start (no iteration on all vertices needed)")
             + (" (at the rounding level of E)" if "rounding level" in res.message else "")
             if res.status is Status.SUCCESS else res.status.value)
     if res.optimality is not None:

@@ -82,7 +82,8 @@ def long_run_reference(problem, max_time, solver=None, options=None):
                 + f" from the problem's initial point, {res.iterations} iterations in "
                 f"{res.seconds:.0f} s, status {ref['status']}"),
         "solver": solver,
-        "options": dict(opts),
+        # every option the solver ran with (its defaults too: they change between versions)
+        "options": dict(res.options or opts),
         "iterations": int(res.iterations),
         "seconds": float(res.seconds),
         "status": ref["status"],

@@ -418,6 +418,16 @@ def test_varpro_subsample_phase_is_reported_and_kept_only_when_it_helps(creature
         solve(creature_flat, "varpro", {"sub_iter": -3})
 
 
+def test_varpro_skips_a_subsample_too_small_for_its_als_matrix():
+    # N = 92, H = 3: a tenth is 9 vertices, fewer than 4H (its S would be singular); with no
+    # minimum set the phase must still not run (nor crash), and the record says what ran
+    problem = synthetic("closest_flat")
+    r = solve(problem, "varpro", {"warmup_min_vertices": 0, "als_warmup_fraction": 0.1,
+                                  "als_warmup_iter": 0, "tol": 1e-10})
+    assert r.ok and "L-BFGS iterations on" not in r.message
+    assert r.history[-1][1] == pytest.approx(r.objective, rel=1e-6)
+
+
 def test_barrier_refuses_other_stages():
     for stage in ("closest_flat", "weights"):
         with pytest.raises(SolverError, match="MVES problems only"):

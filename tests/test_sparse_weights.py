@@ -241,7 +241,7 @@ def test_a_corrupt_cached_kernel_library_is_built_again(monkeypatch, tmp_path):
     assert not kernels.cached()
     # a library that passes its checksum but does not load (never loaded in this process)
     so, record, _ = compiled._paths("kernels", kernels.SOURCE.read_text(), compiled.compiler(),
-                                    None, kernels.FLAGS)
+                                    None, kernels.variants()[0])
     so.parent.mkdir(parents=True)
     so.write_bytes(b"not a library")
     record.write_text(json.dumps({"sha256": file_sha256(so)}))
@@ -470,3 +470,25 @@ def test_the_vector_build_is_tried_first_only_where_the_cpu_has_it(monkeypatch):
     monkeypatch.undo()
     flags = open("/proc/cpuinfo").read() if Path("/proc/cpuinfo").exists() else ""
     assert kernels._cpu_has_vector_flags() == (" avx2" in flags and " fma" in flags)
+
+
+def test_a_newly_preferred_build_is_built_beside_a_cached_plain_one(monkeypatch, tmp_path):
+    # an install from before the vector build: its plain OpenMP build in the cache
+    from hsis_nlp import compiled
+    from hsis_nlp.stages import kernels
+
+    monkeypatch.setenv("HSIS_CACHE", str(tmp_path))
+    monkeypatch.setattr(kernels, "_library", None)
+    monkeypatch.setattr(kernels, "_cpu_has_vector_flags", lambda: False)
+    kernels.load()
+    source = kernels.SOURCE.read_text()
+    assert compiled.is_cached("kernels", source, flags=kernels.FLAGS)
+    monkeypatch.setattr(kernels, "_library", None)  # as a new process on a CPU with AVX2
+    monkeypatch.setattr(kernels, "_cpu_has_vector_flags", lambda: True)
+    vector = kernels.FLAGS + kernels.VECTOR_FLAGS
+    assert kernels.would_compile()  # said before the compile starts
+    kernels.load()
+    assert compiled.is_cached("kernels", source, flags=vector)
+    monkeypatch.setattr(kernels, "_library", None)
+    assert not kernels.would_compile()
+

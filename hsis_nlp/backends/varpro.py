@@ -280,8 +280,10 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     below it), ``max_time`` (seconds, the ALS start included), ``memory``
     (L-BFGS pairs), ``als_warmup_iter`` / ``als_warmup_fraction`` /
     ``warmup_min_vertices`` / ``seed`` (the ALS start, as the alternating
-    back-end's ``warmup_*``; 0 sweeps to start from ``x0`` itself),
-    ``sub_iter`` (L-BFGS iterations on that subsample first; 0 for none),
+    back-end's ``warmup_*``; 0 sweeps for no ALS start), ``sub_iter``
+    (L-BFGS iterations on that subsample before the full ones, on a
+    subsample of at least ``warmup_min_vertices`` and 4H vertices; 0 for
+    none: with ``als_warmup_iter=0`` too the iterations start at ``x0``),
     ``cg_max_iter``, ``cg_tol``, ``lambda_init`` (Gauss-Newton).
     ``callback(iteration, energy)`` after every iteration.
     """
@@ -319,15 +321,19 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     gn = opts["method"] == "gauss-newton"
     sub_note = ""
     cst = flat_constants(vb, Y)
+    W = orthonormal_flat(W)
+    start = None  # the flat solve at W, when the subsample phase compared it
     if int(opts["sub_iter"]) > 0 and not gn:
-        Ws, sub_note = _subsample_phase(W, vb, Y, opts, deadline)
-        if sub_note:  # kept only if it helped the whole problem
+        Ws, n_sub_it, sub_note = _subsample_phase(W, vb, Y, opts, deadline)
+        if n_sub_it:  # kept only if it helped the whole problem
             Ws = orthonormal_flat(Ws)
-            if _solved(Ws, vb, Y, cst)[1] < _solved(orthonormal_flat(W), vb, Y, cst)[1]:
-                W = Ws
+            at_sub, start = _solved(Ws, vb, Y, cst), _solved(W, vb, Y, cst)
+            if at_sub[1] < start[1]:
+                W, start = Ws, at_sub
+                hist.append((time.perf_counter() - t0, at_sub[1]))
             else:
                 sub_note += " (not kept: no lower on all vertices)"
-    pt = _Point(orthonormal_flat(W), vb, Y, cst, hessian=gn)
+    pt = _Point(W, vb, Y, cst, hessian=gn, solved=start)
     tol = float(opts["tol"])
     memory, lam, nu = [], float(opts["lambda_init"]), 2.0
     status, message, it, nfe, ncg = Status.ITERATION_LIMIT, "iteration limit", 0, 1, 0
@@ -364,6 +370,7 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
             if theta < tol:
                 status, message = Status.SUCCESS, f"optimality {theta:.2e} < tol {tol:g}"
     except _Stop as stop:
+        it -= 1  # the iteration whose line search failed took no step
         if theta * pt.energy <= ROUNDING * float(cst.yy.sum()):
             # the decrease one more ALS half-step would give is below what E's own
             # evaluation (a difference of Gram terms) can show: converged to rounding
@@ -400,20 +407,23 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
 
 
 def _subsample_phase(W, vb, Y, opts, deadline):
-    """L-BFGS on the ALS warm-up's vertex subsample from ``W``: the flat (12P, H) and a note.
+    """L-BFGS on the ALS warm-up's vertex subsample from ``W``: the flat (12P, H), the
+    iterations done and a note for the message ("" when the phase did not run).
 
     The same random subsample (``als_warmup_fraction``, ``seed``) as the ALS
     start, skipped when it has fewer than ``warmup_min_vertices`` vertices;
     ``sub_iter`` iterations at most, fewer if its own optimality falls below
-    ``tol`` or the time runs out. Its iterations cost about the fraction of
+    ``tol`` or the time runs out; skipped too below 4H vertices (the ALS
+    matrix of fewer is singular). Its iterations cost about the fraction of
     the full ones and cover the long, flat valley that the full iterations
     would otherwise crawl along.
     """
-    N = vb.shape[0]
+    N, H = vb.shape[0], W.shape[1]
     frac = float(opts["als_warmup_fraction"])
     n_sub = int(round(frac * N))
-    if not 0 < frac < 1 or n_sub < int(opts["warmup_min_vertices"]):
-        return W, ""
+    # at least 4H vertices: below that the ALS matrix S of the subsample is singular
+    if not 0 < frac < 1 or n_sub < max(int(opts["warmup_min_vertices"]), 4 * H):
+        return W, 0, ""
     idx = np.sort(np.random.default_rng(int(opts["seed"])).permutation(N)[:n_sub])
     vs, Ys = vb[idx], Y[idx]
     cs = flat_constants(vs, Ys)
@@ -427,7 +437,7 @@ def _subsample_phase(W, vb, Y, opts, deadline):
             pt, memory, _ = _lbfgs_step(pt, vs, Ys, cs, memory, int(opts["memory"]))
         except _Stop:
             break
-    return pt.W, f", {it} L-BFGS iterations on {n_sub} of {N} vertices"
+    return pt.W, it, f", {it} L-BFGS iterations on {n_sub} of {N} vertices"
 
 
 def _lbfgs_step(pt, vb, Y, cst, memory, m):

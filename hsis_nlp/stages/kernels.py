@@ -92,6 +92,34 @@ def variants():
     return ((FLAGS + VECTOR_FLAGS,) + base) if _cpu_has_vector_flags() else base
 
 
+def _failed_marker(source, flags):
+    """The cache file that records that this compiler could not build ``flags`` (or None)."""
+    cc = compiled.compiler()
+    if cc is None:
+        return None
+    so, _, _ = compiled._paths("kernels", source, cc, None, flags)
+    return so.with_name(so.name + ".failed")
+
+
+def _mark_failed(source, flags):
+    marker = _failed_marker(source, flags)
+    try:
+        if marker is not None:
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.write_text("this compiler could not build the kernels with these flags\n")
+    except OSError:
+        pass  # an unwritable cache: the build is tried again next time
+
+
+def _tries(source):
+    """:func:`variants` in order of preference, those this compiler failed to build last (a
+    compiler without OpenMP: its serial build is loaded, not a failing OpenMP build tried
+    in every process; a newly preferred build is built once, even beside a cached one)."""
+    order = variants()
+    failed = [f for f in order if (m := _failed_marker(source, f)) is not None and m.exists()]
+    return [f for f in order if f not in failed] + failed
+
+
 def cached():
     """True when the compiled library for the current source is in the cache.
 
@@ -106,15 +134,17 @@ def cached():
 
 
 def would_compile():
-    """True when :func:`load` would compile the library now (none loaded or cached, a
-    compiler at hand, no failure already met).
+    """True when :func:`load` would compile the library now (none loaded, its preferred
+    build not cached, a compiler at hand, no failure already met).
 
     Returns
     -------
     bool
     """
-    return (_library is None and _failed is None and not cached()
-            and compiled.compiler() is not None)
+    if _library is not None or _failed is not None or compiled.compiler() is None:
+        return False
+    source = SOURCE.read_text()
+    return not compiled.is_cached("kernels", source, flags=_tries(source)[0])
 
 
 def require_compiler():
@@ -149,17 +179,15 @@ def load():
         return _library
     source = SOURCE.read_text()
     errors = []
-    # a build already cached first (e.g. the serial one of a compiler without OpenMP: not a
-    # failing OpenMP build in every process), then the others, each in order of preference
-    order = variants()
-    cached_ones = [f for f in order if compiled.is_cached("kernels", source, flags=f)]
-    tries = cached_ones + [f for f in order if f not in cached_ones]
+    tries = _tries(source)
     for flags in tries:
         try:
             path, _ = compiled.library("kernels", source, tuple(_SIGNATURES), flags=flags,
                                        loads=_loads)
         except (compiled.CompileError, OSError) as exc:  # OSError: the cache cannot be written
             errors.append(f"{' '.join(flags)}: {exc}")
+            if isinstance(exc, compiled.CompileError):
+                _mark_failed(source, flags)
             continue
         lib = _open(path)
         if lib is not None:
