@@ -134,6 +134,12 @@ class Problem:
     numeric_f : callable, optional
         ``x -> f(x)`` in numpy, the same objective as ``f`` (see
         :meth:`evaluate`).
+    numeric_g : callable, optional
+        ``x -> g(x)`` (m,) in numpy, the same constraints as ``g`` (see
+        :meth:`constraints`). ``g`` itself may then be a function of no
+        arguments that builds the expression on first use (``lbg`` gives
+        ``m`` until then): a back-end that never asks for it does not pay
+        for it.
     structure : BilinearLSQ or MvesPairs, optional
         The problem's special form, for the back-ends that use one (each
         back-end's ``accepts(problem)`` says which it needs).
@@ -178,6 +184,7 @@ class Problem:
     name: str = ""
     hess_lag: object = None
     numeric_f: object = None
+    numeric_g: object = None
     structure: object = None
     callbacks: list = field(default_factory=list)
     manifest: dict = None
@@ -194,7 +201,14 @@ class Problem:
         if self.p is None:
             self.p = sym.sym("p", 0, 1)
             self.p_value = np.zeros(0)
-        if self.g is None or (hasattr(self.g, "numel") and self.g.numel() == 0):
+        if callable(self.g) and not isinstance(self.g, (ca.MX, ca.SX, ca.DM)):
+            # built on first use (see __getattr__); m from lbg until then
+            if self.numeric_g is None:
+                raise ProblemError("Problem.g: a builder needs numeric_g (the constraints "
+                                   "without the expression)")
+            self._g_builder, self._m_lazy = self.g, int(np.asarray(self.lbg).size)
+            del self.g
+        elif self.g is None or (hasattr(self.g, "numel") and self.g.numel() == 0):
             self.g = sym(0, 1)
         n, m = self.n, self.m
         self.lbx = _vec(self.lbx, n, "lbx", -np.inf)
@@ -224,6 +238,13 @@ class Problem:
         if name == "f" and "_f_builder" in d:
             self.f = d.pop("_f_builder")()
             return self.f
+        if name == "g" and "_g_builder" in d:
+            g = d.pop("_g_builder")()
+            if int(g.numel()) != d["_m_lazy"]:
+                raise ProblemError(f"Problem.g: the builder gave {int(g.numel())} constraints, "
+                                   f"lbg has {d['_m_lazy']}")
+            self.g = g
+            return self.g
         if name == "_fg":
             self._fg = ca.Function("fg", [self.x, self.p], [self.f, self.g])
             return self._fg
@@ -243,6 +264,8 @@ class Problem:
     @property
     def m(self):
         """int: number of constraints."""
+        if "_g_builder" in self.__dict__:
+            return self._m_lazy
         return int(self.g.numel())
 
     @property
@@ -300,7 +323,9 @@ class Problem:
         return float(f)
 
     def constraints(self, x):
-        """Constraint values ``g(x; p)``, (m,) float array."""
+        """Constraint values ``g(x; p)``, (m,) float array (by ``numeric_g`` when given)."""
+        if self.numeric_g is not None:
+            return np.asarray(self.numeric_g(self._check_x(x)), dtype=float).ravel()
         _, g = self._fg(self._check_x(x), self.p_value)
         return np.asarray(g, dtype=float).ravel()
 

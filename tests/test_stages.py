@@ -395,3 +395,23 @@ def test_weight_qp_is_the_best_of_every_face_on_small_supports():
             best = np.where(feas, np.minimum(best, val), best)
     got = np.einsum("nh,nhk,nk->n", w, Q, w) - 2 * np.einsum("nh,nh->n", q, w)
     np.testing.assert_allclose(got, best, rtol=1e-9, atol=1e-9)
+
+
+def test_mves_numeric_objective_and_constraints_match_casadis_and_g_is_built_only_on_use():
+    rng = np.random.default_rng(8)
+    z = rng.standard_normal((60, 4))
+    for facets in (None, (rng.random((60, 5)) < 0.5) | (np.arange(60) < 5)[:, None]):
+        prob = mves_problem(z, facets=facets)
+        assert "_g_builder" in prob.__dict__  # not built by the builder itself
+        m = prob.m
+        # the barrier back-end runs on numeric_f / numeric_g: still no expression after it
+        r = solve(prob, "barrier", {"max_iter": 5})
+        assert np.isfinite(r.objective) and "_g_builder" in prob.__dict__
+        for x in (prob.x0, r.x, prob.x0 + 0.1 * rng.standard_normal(prob.n)):
+            f_sym, g_sym = prob._fg(x, prob.p_value)  # builds g now
+            assert prob.evaluate(x) == pytest.approx(float(f_sym), rel=1e-13)
+            np.testing.assert_allclose(prob.constraints(x), np.asarray(g_sym).ravel(),
+                                       rtol=1e-13, atol=1e-13)
+        assert "_g_builder" not in prob.__dict__ and prob.m == m == prob.g.numel()
+    # a singular simplex: the numeric objective is +inf, as the CasADi callback's
+    assert mves_problem(z).evaluate(np.zeros(25)) == np.inf

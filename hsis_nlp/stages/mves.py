@@ -335,16 +335,33 @@ def mves_problem(z, A0=None, b0=None, facets=None):
     x = ca.MX.sym("x", H * H)
     At = ca.reshape(x, H, H)
     lad = LogAbsDet(H, f"logabsdet{H}")
-    D = _barycentric_map(z)
+    rows = None
     if facets is not None:
         facets = np.asarray(facets, dtype=bool)
         if facets.shape != (N, H):
             raise ProblemError(f"mves: facets must be ({N}, {H}), got {facets.shape}")
-        D = D[np.flatnonzero(facets.ravel())]
-    n_in = D.shape[0]
-    Dm = ca.DM(ca.Sparsity(D.shape[0], D.shape[1], D.indptr.tolist(), D.indices.tolist()),
-               D.data)
-    g = ca.vertcat(ca.mtimes(Dm, x), ca.sum1(At).T)
+        rows = np.flatnonzero(facets.ravel())
+    n_in = N * H if rows is None else rows.size
+    zh = np.column_stack([z, np.ones(N)])
+
+    def g():
+        # the constraint matrix as a CasADi DM: built only for a back-end that asks for the
+        # expression (IPOPT, nlopt); the barrier rounds use numeric_g (TUNING.md)
+        D = _barycentric_map(z)
+        if rows is not None:
+            D = D[rows]
+        Dm = ca.DM(ca.Sparsity(D.shape[0], D.shape[1], D.indptr.tolist(),
+                               D.indices.tolist()), D.data)
+        return ca.vertcat(ca.mtimes(Dm, x), ca.sum1(At).T)
+
+    def numeric_g(xv):
+        Atv = np.asarray(xv, dtype=float).reshape(H, H, order="F")
+        w = (zh @ Atv.T).ravel()  # point-major: row i H + h is w_ih
+        return np.concatenate([w if rows is None else w[rows], Atv.sum(axis=0)])
+
+    def numeric_f(xv):
+        sign, val = np.linalg.slogdet(np.asarray(xv, dtype=float).reshape(H, H, order="F"))
+        return -val if sign != 0 else np.inf
     e = np.zeros(H)
     e[-1] = 1.0
     lbg = np.concatenate([np.zeros(n_in), e])
@@ -372,6 +389,8 @@ def mves_problem(z, A0=None, b0=None, facets=None):
         },
         name=f"N={N},k={k}",
         hess_lag=hess_lag,
+        numeric_f=numeric_f,
+        numeric_g=numeric_g,
         structure=structure,
         callbacks=[lad, hess_lag],
     )
