@@ -425,16 +425,17 @@ def closest_flat_stage(values, options, log):
             log.count("closest flat", it, total, f"E_RMS ~ {inp.e_rms(E):.4f} {where}")
         res = solve(flat, options.flat_solver, fopts, callback=cb)
     elif base == "varpro":
-        from .backends.varpro import check_options as varpro_options
+        from .backends.varpro import check_options as varpro_options, subsample_size
         vo = varpro_options(fopts)
         N = inp.rest.shape[0]
         n_sub = int(round(float(vo["als_warmup_fraction"]) * N))
-        sub = (0 < n_sub < N and n_sub >= max(int(vo["warmup_min_vertices"]), 4 * inp.H))
-        start = (f"{vo['als_warmup_iter']} ALS sweeps and up to {vo['sub_iter']} L-BFGS "
-                 f"iterations on {n_sub} of the {N} vertices"
-                 if sub and vo["method"] == "lbfgs" and vo["sub_iter"] else
-                 f"{vo['als_warmup_iter']} ALS sweeps on {n_sub} of the {N} vertices" if sub
-                 else "ALS sweeps on all vertices (too few for a subsample)")
+        if subsample_size(N, inp.H, vo):
+            start = (f"{vo['als_warmup_iter']} ALS sweeps and up to {vo['sub_iter']} L-BFGS "
+                     f"iterations on {n_sub} of the {N} vertices")
+        elif 0 < n_sub < N and n_sub >= int(vo["warmup_min_vertices"]):
+            start = f"{vo['als_warmup_iter']} ALS sweeps on {n_sub} of the {N} vertices"
+        else:
+            start = "ALS sweeps on all vertices (too few for a subsample)"
         log.say("closest flat", f"varpro ({vo['method']}) on {flat.n} variables: {start}, "
                 f"then up to {vo['max_iter']} iterations on all or until optimality < "
                 f"{vo['tol']:g} ...")

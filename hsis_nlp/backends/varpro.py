@@ -323,7 +323,7 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     cst = flat_constants(vb, Y)
     W = orthonormal_flat(W)
     start = None  # the flat solve at W, when the subsample phase compared it
-    if int(opts["sub_iter"]) > 0 and not gn:
+    if not gn:
         Ws, n_sub_it, sub_note = _subsample_phase(W, vb, Y, opts, deadline)
         if n_sub_it:  # kept only if it helped the whole problem
             Ws = orthonormal_flat(Ws)
@@ -406,23 +406,35 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     )
 
 
+def subsample_size(N, H, opts):
+    """Vertices of the subsample the L-BFGS subsample phase runs on, 0 when it does not run.
+
+    The ALS warm-up's fraction of the ``N`` vertices, at least
+    ``warmup_min_vertices`` and 4H (below that the ALS matrix S of the
+    subsample is singular); 0 for Gauss-Newton or ``sub_iter=0``.
+    """
+    frac = float(opts["als_warmup_fraction"])
+    n_sub = int(round(frac * N))
+    if (opts["method"] != "lbfgs" or int(opts["sub_iter"]) <= 0 or not 0 < frac < 1
+            or n_sub < max(int(opts["warmup_min_vertices"]), 4 * H)):
+        return 0
+    return n_sub
+
+
 def _subsample_phase(W, vb, Y, opts, deadline):
     """L-BFGS on the ALS warm-up's vertex subsample from ``W``: the flat (12P, H), the
     iterations done and a note for the message ("" when the phase did not run).
 
     The same random subsample (``als_warmup_fraction``, ``seed``) as the ALS
-    start, skipped when it has fewer than ``warmup_min_vertices`` vertices;
-    ``sub_iter`` iterations at most, fewer if its own optimality falls below
-    ``tol`` or the time runs out; skipped too below 4H vertices (the ALS
-    matrix of fewer is singular). Its iterations cost about the fraction of
+    start, of :func:`subsample_size` vertices (skipped at 0); ``sub_iter``
+    iterations at most, fewer if its own optimality falls below ``tol`` or
+    the time runs out. Its iterations cost about the fraction of
     the full ones and cover the long, flat valley that the full iterations
     would otherwise crawl along.
     """
-    N, H = vb.shape[0], W.shape[1]
-    frac = float(opts["als_warmup_fraction"])
-    n_sub = int(round(frac * N))
-    # at least 4H vertices: below that the ALS matrix S of the subsample is singular
-    if not 0 < frac < 1 or n_sub < max(int(opts["warmup_min_vertices"]), 4 * H):
+    N = vb.shape[0]
+    n_sub = subsample_size(N, W.shape[1], opts)
+    if not n_sub:
         return W, 0, ""
     idx = np.sort(np.random.default_rng(int(opts["seed"])).permutation(N)[:n_sub])
     vs, Ys = vb[idx], Y[idx]

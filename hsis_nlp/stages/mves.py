@@ -90,6 +90,12 @@ class _LogAbsDetGrad(ca.Callback):
         return ca.Function(name, [A, o, J], out, inames, onames, opts)
 
 
+def log_abs_det(M):
+    """``log|det M|`` of a square float array, ``-inf`` when ``M`` is singular."""
+    sign, val = np.linalg.slogdet(np.asarray(M, dtype=float))
+    return float(val) if sign != 0 else -np.inf
+
+
 class LogAbsDet(ca.Callback):
     """CasADi function ``A (k, k) -> log|det A|`` with exact first and second derivatives."""
 
@@ -111,8 +117,7 @@ class LogAbsDet(ca.Callback):
         return ca.Sparsity.dense(1, 1)
 
     def eval(self, arg):
-        sign, val = np.linalg.slogdet(np.asarray(arg[0]))
-        return [val if sign != 0 else -np.inf]
+        return [log_abs_det(arg[0])]
 
     def has_jacobian(self):
         return True
@@ -359,9 +364,8 @@ def mves_problem(z, A0=None, b0=None, facets=None):
         w = (zh @ Atv.T).ravel()  # point-major: row i H + h is w_ih
         return np.concatenate([w if rows is None else w[rows], Atv.sum(axis=0)])
 
-    def numeric_f(xv):
-        sign, val = np.linalg.slogdet(np.asarray(xv, dtype=float).reshape(H, H, order="F"))
-        return -val if sign != 0 else np.inf
+    def numeric_f(xv):  # -lad(At), as the expression f
+        return -log_abs_det(np.asarray(xv, dtype=float).reshape(H, H, order="F"))
     e = np.zeros(H)
     e[-1] = 1.0
     lbg = np.concatenate([np.zeros(n_in), e])
