@@ -82,6 +82,86 @@ def flat_constants(vb, Y):
     return FlatConstants(vbT, vbT[_PAIR_C] * vbT[_PAIR_D], np.einsum("nr,nr->n", Y, Y))
 
 
+#: the flat back-ends' default ``principal_rtol``: directions of the data may be dropped
+#: while the energy they hold is at most this fraction of the start's energy
+PRINCIPAL_RTOL = 1e-9
+#: a solve on principal coordinates goes on with the full data once the dropped energy is
+#: more than this fraction of the energy reached (below, it moves E_RMS by at most half of
+#: that, relatively, and the optimality measure by at most that)
+PRINCIPAL_ACCEPT = 1e-7
+
+
+class PrincipalCoordinates(NamedTuple):
+    """The deformed positions in the leading directions of their row space.
+
+    Build with :func:`principal_coordinates`. ``U`` (3P, r) has orthonormal
+    columns; the closest-flat energy of a lifted flat is the reduced energy
+    plus ``tail`` (see :func:`principal_coordinates`).
+
+    Attributes
+    ----------
+    U : (3P, r) float array
+    Y : (N, r) float array
+        ``Y U``.
+    tail : float
+        ``||Y - Y U U^T||_F^2``, the energy no flat in ``span(U)`` can explain.
+    """
+
+    U: np.ndarray
+    Y: np.ndarray
+    tail: float
+
+    def reduce(self, W):
+        """``(U^T (x) I_4) W``: the flat (12P, H) in the reduced rows (4r, H)."""
+        H = W.shape[1]
+        return (self.U.T @ W.reshape(-1, 4 * H)).reshape(-1, H)
+
+    def lift(self, W):
+        """``(U (x) I_4) W``: a reduced flat (4r, H) as a flat (12P, H)."""
+        H = W.shape[1]
+        return (self.U @ W.reshape(-1, 4 * H)).reshape(-1, H)
+
+
+def principal_coordinates(Y, max_tail):
+    r"""The closest-flat data in the fewest leading directions that lose at most ``rtol``.
+
+    With ``U`` the leading eigenvectors of ``Y^T Y`` (3P, 3P) and ``G = U
+    G_r`` (the flat's rows in ``span(U)``), vertex ``i``'s residual splits
+    into ``G_r K_i - U^T y_i`` and ``-(I - U U^T) y_i``, the second
+    independent of ``z_i``; so the optimal coordinates are the same and
+
+    .. math:: E(U G_r) = E_r(G_r) + \|Y (I - U U^T)\|_F^2 ,
+
+    where ``E_r`` is the energy of the data ``Y U`` (N, r). ``r`` is the
+    smallest rank with that tail at most ``max_tail``; a flat solver can
+    then work on 4r instead of 12P rows. It pays when the poses are
+    correlated (a periodic gait, a long sequence); the flat back-ends take
+    ``max_tail`` as a small fraction of their start's energy
+    (``principal_rtol``).
+
+    Parameters
+    ----------
+    Y : (N, 3P) float array
+    max_tail : float
+        Largest energy left unexplained; 0 for no reduction.
+
+    Returns
+    -------
+    PrincipalCoordinates or None
+        None when no direction can be dropped.
+    """
+    D = Y.shape[1]
+    if not max_tail > 0 or D < 2:
+        return None
+    lam, V = np.linalg.eigh(Y.T @ Y)  # ascending
+    tails = np.cumsum(np.maximum(lam, 0.0))  # tails[j]: energy of the j+1 smallest directions
+    dropped = min(int(np.searchsorted(tails, max_tail, side="right")), D - 1)
+    if dropped == 0:
+        return None
+    U = np.ascontiguousarray(V[:, dropped:][:, ::-1])
+    return PrincipalCoordinates(U, Y @ U, float(tails[dropped - 1]))
+
+
 @functools.lru_cache(maxsize=None)
 def _packed_layout(n):
     """Column-packed lower triangle of an n x n matrix.

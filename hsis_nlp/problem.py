@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from .bilinear import principal_coordinates
 from .errors import ProblemError
 
 
@@ -55,6 +56,15 @@ class BilinearLSQ:
     Y: np.ndarray
     n_handles: int
     chart: object
+    _principal: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def principal_coordinates(self, max_tail):
+        """:func:`~hsis_nlp.bilinear.principal_coordinates` of ``Y`` (or None), computed
+        once per ``max_tail`` (an absolute energy) and kept."""
+        key = float(max_tail)
+        if key not in self._principal:
+            self._principal[key] = principal_coordinates(self.Y, key)
+        return self._principal[key]
 
     def to_W(self, x):
         """``[p, B]`` (12P, H) of a point ``x`` (n,) of the problem."""

@@ -665,3 +665,46 @@ def test_barrier_newton_matrix_is_the_pairs_gauss_newton_part_plus_the_logdet_he
     x = theta.ravel()
     Hf = np.column_stack([(grad(x + e * u) - grad(x - e * u)) / (2 * e) for u in np.eye(k * H)])
     np.testing.assert_allclose(K, Kc + Hf, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def repeated_poses_flat():
+    """A closest-flat problem whose poses repeat (6 noisy poses, 4 of them twice, H=5):
+    12 of its 30 pose rows add no direction to the data."""
+    from hsis_nlp import pipeline
+    from hsis_nlp.stages.closest_flat import closest_flat_problem, initial_flat
+    from hsis_nlp.synthetic import make_animation
+
+    a = make_animation(n_handles=5, n_poses=6, shape="creature", seed=2, noise=0.002)
+    poses = np.concatenate([a.poses, a.poses[:4]])
+    inp = pipeline.SkinInputs.of(a.rest, poses, a.faces, 5)
+    pv, _ = pipeline.per_vertex_stage({"inputs": inp}, pipeline.skin_options(handles=5),
+                                      pipeline.StageLog())
+    return closest_flat_problem(inp.rest_n, inp.poses_n, 5, initial_flat(pv, 5))
+
+
+@pytest.mark.parametrize("solver, opts", [("varpro", {"tol": 1e-10}),
+                                          ("alternating", {"max_iter": 100, "tol": 0})])
+def test_flat_back_ends_work_on_the_principal_coordinates_of_the_data(repeated_poses_flat,
+                                                                       solver, opts):
+    from hsis_nlp.backends.varpro import _Point, orthonormal_flat
+    from hsis_nlp.bilinear import flat_constants
+
+    problem = repeated_poses_flat
+    st = problem.structure
+    reduced = solve(problem, solver, opts)
+    full = solve(problem, solver, {**opts, "principal_rtol": 0})
+    assert "on 18 of 30 principal coordinates of the data, 0 on all" in reduced.message
+    assert "principal" not in full.message
+    assert reduced.objective == pytest.approx(full.objective, rel=1e-7)
+    assert reduced.history[-1][1] == pytest.approx(reduced.objective, rel=1e-7)
+    # dropping directions that matter at the energy reached: the solve goes on with all the
+    # data, and (varpro) ends at a point stationary for the whole problem
+    coarse = solve(problem, solver, {**opts, "principal_rtol": 0.1})
+    n_all = int(coarse.message.split(" principal coordinates of the data, ")[1].split()[0])
+    assert "of 30 principal coordinates" in coarse.message and n_all > 0
+    if solver == "varpro":
+        assert coarse.ok and coarse.optimality < 1e-10
+        W = orthonormal_flat(st.to_W(coarse.x))
+        assert _Point(W, st.vb, st.Y, flat_constants(st.vb, st.Y)).optimality < 1e-9
+        assert coarse.objective == pytest.approx(full.objective, rel=0.02)

@@ -229,3 +229,32 @@ def test_extrapolated_sweeps_beat_plain_als_in_the_same_sweeps():
     assert E < E_plain < flat_energy(W0, vb, Y)
     # the noise floor: the generating flat's energy, which the fit must reach
     assert E <= 1.001 * flat_energy(Wtrue, vb, Y)
+
+def test_principal_coordinates_keep_the_flat_energy_up_to_the_dropped_energy():
+    from hsis_nlp.bilinear import principal_coordinates
+
+    rng = np.random.default_rng(7)
+    N, P, H = 400, 8, 3
+    vb = np.column_stack([rng.standard_normal((N, 3)), np.ones(N)])
+    # 24 pose rows, correlated: a 9-dimensional motion plus small independent noise
+    Y = rng.standard_normal((N, 9)) @ rng.standard_normal((9, 3 * P))
+    Y += 1e-4 * rng.standard_normal(Y.shape)
+    lam = np.sort(np.linalg.eigvalsh(Y.T @ Y))
+    max_tail = 1.5 * lam[:15].sum()  # room for the 15 noise directions, not for a 16th
+    pc = principal_coordinates(Y, max_tail)
+    assert pc.U.shape == (3 * P, 9) and pc.Y.shape == (N, 9)
+    assert np.allclose(pc.U.T @ pc.U, np.eye(9))
+    assert pc.tail <= max_tail
+    assert pc.tail == pytest.approx(((Y - Y @ pc.U @ pc.U.T) ** 2).sum(), rel=1e-6)
+    # any flat in span(U): the full energy is the reduced one plus the dropped energy
+    for _ in range(3):
+        Wr = rng.standard_normal((4 * 9, H))
+        W = pc.lift(Wr)
+        assert W.shape == (12 * P, H)
+        assert np.allclose(pc.reduce(W), Wr)
+        assert flat_energy(W, vb, Y) == pytest.approx(flat_energy(Wr, vb, pc.Y) + pc.tail,
+                                                      rel=1e-9)
+    # nothing to drop: no reduction
+    assert principal_coordinates(Y, 0.0) is None
+    assert principal_coordinates(Y, 0.5 * lam[0]) is None
+    assert principal_coordinates(rng.standard_normal((N, 3 * P)), 1e-12) is None

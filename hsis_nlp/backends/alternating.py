@@ -23,7 +23,8 @@ import time
 
 import numpy as np
 
-from ..bilinear import _flat_solve, _handles_from_rows, flat_constants, flat_energy
+from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _flat_solve, _handles_from_rows, \
+    flat_constants, flat_energy
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -32,7 +33,7 @@ from .options import check_options as _check_options
 #: every option and its default (see :func:`solve`)
 DEFAULTS = {"max_iter": 1000, "tol": 1e-8, "atol": 1e-15, "max_time": 600.0,
             "extrapolate": True, "warmup_fraction": 0.0, "warmup_iter": 200,
-            "warmup_min_vertices": 1000, "seed": 0}
+            "warmup_min_vertices": 1000, "seed": 0, "principal_rtol": PRINCIPAL_RTOL}
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
 #: extrapolation step ``alpha`` along the sweep: start, growth on success (up to the
@@ -55,27 +56,31 @@ def check_options(options, algorithm=None):
 
 
 def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=0, scale=1.0,
-            constants=None):
+            constants=None, tail=0.0, size=None, floor=0.0):
     """ALS sweeps from ``W`` on the vertices ``vb``, ``Y``; the best point and why it stopped.
 
     ``constants`` is :func:`~hsis_nlp.bilinear.flat_constants` of ``vb``, ``Y``
     (computed when omitted). The coefficients ``[1, z_i]`` stay as rows
-    (H, N), the layout both half-steps use.
+    (H, N), the layout both half-steps use. On principal coordinates
+    (:func:`~hsis_nlp.bilinear.principal_coordinates`), ``tail`` is added to
+    every energy and ``size`` is the full data's number of values; the
+    sweeps stop (ITERATION_LIMIT) once the energy is at most ``floor``.
     """
     H = W.shape[1]
+    size = Y.size if size is None else size
     cst = flat_constants(vb, Y) if constants is None else constants
     C, e = _flat_solve(W, vb, Y, constants=cst)  # rows [1, z, 1]: C[:H] = [1, z]^T
-    E = float(e.sum())
+    E = float(e.sum()) + tail
     hist = []
     alpha, status, message, it = ALPHA_START, Status.ITERATION_LIMIT, "iteration limit", 0
     for it in range(1, max_iter + 1):
         Wn = _handles_from_rows(C[:H], cst.vbT, Y)
         Cn, en = _flat_solve(Wn, vb, Y, constants=cst)
-        En = float(en.sum())
+        En = float(en.sum()) + tail
         if extrap:
             We = W + alpha * (Wn - W)
             Ce, ee = _flat_solve(We, vb, Y, constants=cst)
-            Ee = float(ee.sum())
+            Ee = float(ee.sum()) + tail
             if Ee < En:
                 Wn, Cn, En = We, Ce, Ee
                 alpha = min(alpha * ALPHA_GROW, ALPHA_MAX)
@@ -90,11 +95,13 @@ def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=
         if not np.isfinite(E):
             status, message = Status.NUMERICAL_TROUBLE, "energy not finite"
             break
-        if E <= atol * Y.size:
-            status, message = Status.SUCCESS, f"exact fit: mean squared residual {E / Y.size:.2e}"
+        if E <= atol * size:
+            status, message = Status.SUCCESS, f"exact fit: mean squared residual {E / size:.2e}"
             break
         if 0 <= dec < tol:
             status, message = Status.SUCCESS, f"relative decrease {dec:.2e} < tol {tol:g}"
+            break
+        if E <= floor:
             break
         if time.perf_counter() > deadline:
             status, message = Status.TIME_LIMIT, "time limit"
@@ -113,7 +120,12 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     the first ``warmup_iter`` sweeps use, skipped when that is fewer than
     ``warmup_min_vertices``: then the full phase gets the warm-up's work
     instead, ``warmup_iter * warmup_fraction`` more sweeps), ``seed`` (of
-    the subsample).
+    the subsample), ``principal_rtol`` (sweep on the data's principal
+    coordinates, :func:`~hsis_nlp.bilinear.principal_coordinates`, dropping
+    directions that hold at most this fraction of the start's energy; the
+    sweeps go on with the full data when that is not negligible
+    (:data:`~hsis_nlp.bilinear.PRINCIPAL_ACCEPT`) at the energy reached; 0
+    for none).
     ``callback(iteration, energy)`` is called after every sweep (warm-up
     sweeps report the subsample's energy scaled by ``N / n_sub``).
     """
@@ -136,27 +148,52 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     cst = flat_constants(vb, Y)
     E0 = flat_energy(W, vb, Y, cst)
     hist = [(0.0, E0)]
+    # the sweeps on the data's principal coordinates, the energy they cannot explain added
+    pc = st.principal_coordinates(opts["principal_rtol"] * E0)
+    Yw, cw, tail = (Y, cst, 0.0) if pc is None else (pc.Y, flat_constants(vb, pc.Y), pc.tail)
+    if pc is not None:
+        W = pc.reduce(W)
     n_sub = int(round(frac * N))
     warm_it = 0
     if 0 < frac < 1 and n_sub >= int(opts["warmup_min_vertices"]) and int(opts["warmup_iter"]) > 0:
         idx = np.sort(np.random.default_rng(int(opts["seed"])).permutation(N)[:n_sub])
-        Ws, _, _, _, warm_it, _ = _sweeps(W, vb[idx], Y[idx], int(opts["warmup_iter"]), 0.0,
-                                          atol, deadline, extrap, callback, scale=N / n_sub)
+        Ws, _, _, _, warm_it, _ = _sweeps(W, vb[idx], Yw[idx], int(opts["warmup_iter"]), 0.0,
+                                          atol, deadline, extrap, callback, scale=N / n_sub,
+                                          tail=tail * n_sub / N, size=Y.size * n_sub / N)
         # keep the warm-up only if it helped the whole problem
-        Ew = flat_energy(Ws, vb, Y, cst)
+        Ew = flat_energy(Ws, vb, Yw, cw) + tail
         if Ew < E0:
             W = Ws
             hist.append((time.perf_counter() - t0, Ew))
     elif 0 < frac < 1:
         # too few vertices to subsample: the warm-up's work in full sweeps instead
         max_iter += int(round(int(opts["warmup_iter"]) * frac))
-    W, E, status, message, it, h = _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap,
-                                           callback, it0=warm_it, constants=cst)
+    # on principal coordinates until the energy they leave out would matter
+    W, E, status, message, it, h = _sweeps(W, vb, Yw, max_iter, tol, atol, deadline, extrap,
+                                           callback, it0=warm_it, constants=cw, tail=tail,
+                                           size=Y.size, floor=tail / PRINCIPAL_ACCEPT)
     hist += [(t - t0, e) for t, e in h]
+    pc_note = ""
+    if pc is not None:
+        W = pc.lift(W)
+        reduced = it
+        if (tail > PRINCIPAL_ACCEPT * E and it < max_iter
+                and status not in (Status.TIME_LIMIT, Status.NUMERICAL_TROUBLE)):
+            # the dropped directions matter at this energy: on with the full data
+            W, E, status, message, more, h = _sweeps(W, vb, Y, max_iter - it, tol, atol,
+                                                     deadline, extrap, callback,
+                                                     it0=warm_it + it, constants=cst)
+            hist += [(t - t0, e) for t, e in h]
+            it += more
+        if it:
+            pc_note = (f"; {reduced} sweeps on {pc.U.shape[1]} of {Y.shape[1]} principal "
+                       f"coordinates of the data, {it - reduced} on all")
     if status is Status.TIME_LIMIT:
         message = f"time limit {max_time:g} s"
     if warm_it:
-        message += f" (after {warm_it} warm-up sweeps on {n_sub} of {N} vertices)"
+        message += f" (after {warm_it} warm-up sweeps on {n_sub} of {N} vertices{pc_note})"
+    elif pc_note:
+        message += f" ({pc_note[2:]})"
     seconds = time.perf_counter() - t0
     try:
         x = to_x(W)

@@ -58,8 +58,8 @@ import time
 
 import numpy as np
 
-from ..bilinear import _augmented_gram, _flat_solve, _packed_layout, _packed_schur_solve, \
-    flat_constants
+from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _augmented_gram, _flat_solve, \
+    _packed_layout, _packed_schur_solve, flat_constants
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -68,13 +68,13 @@ DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
             "memory": 1, "als_warmup_iter": 50, "als_warmup_fraction": 0.25,
             "warmup_min_vertices": 1000, "seed": 0, "sub_iter": 400, "cg_max_iter": 50,
             "cg_tol": 0.1,
-            "lambda_init": 1e-3}
+            "lambda_init": 1e-3, "principal_rtol": PRINCIPAL_RTOL}
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
 METHODS = ("lbfgs", "gauss-newton")
 _INT = ("max_iter", "memory", "als_warmup_iter", "warmup_min_vertices", "seed", "sub_iter",
         "cg_max_iter")
-_FLOAT = ("tol", "max_time", "als_warmup_fraction", "cg_tol", "lambda_init")
+_FLOAT = ("tol", "max_time", "als_warmup_fraction", "cg_tol", "lambda_init", "principal_rtol")
 #: relative ridge on each M_i^T M_i (as the closest-flat problem's)
 RIDGE = 1e-12
 #: a failed line search where one more ALS half-step would lower E by at most
@@ -146,10 +146,15 @@ class _Point:
     cst : FlatConstants
     hessian : bool
         Keep what the Gauss-Newton operator needs (the per-vertex ``M_i^T M_i``).
+    solved : tuple, optional
+        :func:`_solved` at ``W`` when already computed.
+    tail : float
+        Energy added to ``E`` (the part principal coordinates leave out).
     """
 
-    def __init__(self, W, vb, Y, cst, hessian=False, solved=None):
+    def __init__(self, W, vb, Y, cst, hessian=False, solved=None, tail=0.0):
         self.W = W
+        self.tail = tail
         H = W.shape[1]
         self.H, self.k = H, H - 1
         self.G = W.reshape(-1, 4 * H)
@@ -157,7 +162,7 @@ class _Point:
         self.vbT = cst.vbT
         N = vb.shape[0]
         if solved is None or (hessian and self.k):
-            solved = _solved(W, vb, Y, cst, hessian)
+            solved = _solved(W, vb, Y, cst, hessian, tail)
         ones_z_one, energy, Minv = solved
         if hessian and self.k:
             self.Minv = Minv
@@ -198,9 +203,10 @@ class _Point:
         return self.project(U @ self.K.T)
 
 
-def _solved(W, vb, Y, cst, hessian=False):
-    """The flat solve at ``W``: rows ``[1, z, 1]`` (H+1, N), the energy ``E`` and, with
-    ``hessian``, the inverses of the ridged ``M_i^T M_i`` (N, H-1, H-1) (else None)."""
+def _solved(W, vb, Y, cst, hessian=False, tail=0.0):
+    """The flat solve at ``W``: rows ``[1, z, 1]`` (H+1, N), the energy ``E`` (plus
+    ``tail``) and, with ``hessian``, the inverses of the ridged ``M_i^T M_i``
+    (N, H-1, H-1) (else None)."""
     H = W.shape[1]
     k = H - 1
     N = vb.shape[0]
@@ -216,7 +222,7 @@ def _solved(W, vb, Y, cst, hessian=False):
         MtM[:, np.arange(k), np.arange(k)] += delta[:, None]
         Minv = np.linalg.inv(MtM)
     ones_z_one, energy = _packed_schur_solve(Ap[:-1], H, delta)
-    return ones_z_one, float(np.maximum(energy, 0.0).sum()), Minv
+    return ones_z_one, float(np.maximum(energy, 0.0).sum()) + tail, Minv
 
 
 def _pcg(pt, lam, max_iter, rtol):
@@ -271,6 +277,75 @@ class _Stop(Exception):
     pass
 
 
+class _Run:
+    """The iterations of :func:`solve` on every vertex, resumable on other data.
+
+    Holds the point, the counters, the memory and damping and why the last
+    :meth:`iterate` stopped; appends to ``hist`` and calls ``callback``.
+    """
+
+    def __init__(self, opts, deadline, callback, hist, t0):
+        self.opts, self.deadline, self.callback, self.hist, self.t0 = \
+            opts, deadline, callback, hist, t0
+        self.gn = opts["method"] == "gauss-newton"
+        self.pt = None
+        self.it, self.nfe, self.ncg = 0, 1, 0
+        self.lam, self.nu = float(opts["lambda_init"]), 2.0
+        self.status, self.message = Status.ITERATION_LIMIT, "iteration limit"
+
+    def iterate(self, pt, vb, Y, cst, yy, floor=0.0):
+        """Iterate from ``pt`` on ``vb``, ``Y`` (``cst`` their constants, ``yy`` the full
+        data's ``sum ||y_i||^2``) until a stop, the iteration budget runs out or the
+        energy is at most ``floor`` (then the status stays ITERATION_LIMIT)."""
+        opts = self.opts
+        tol, size = float(opts["tol"]), vb.shape[0] * Y.shape[1]
+        memory = []
+        self.pt = pt
+        self.status, self.message = Status.ITERATION_LIMIT, "iteration limit"
+        theta = pt.optimality
+        try:
+            while True:
+                if theta < tol:
+                    self.status, self.message = Status.SUCCESS, \
+                        f"optimality {theta:.2e} < tol {tol:g}"
+                    break
+                if pt.energy <= 1e-30 * size:
+                    self.status, self.message = Status.SUCCESS, "exact fit"
+                    break
+                if self.it >= int(opts["max_iter"]) or pt.energy <= floor:
+                    break
+                if time.perf_counter() > self.deadline:
+                    self.status, self.message = Status.TIME_LIMIT, \
+                        f"time limit {opts['max_time']:g} s"
+                    break
+                if self.gn:
+                    pt, self.lam, self.nu, used = _gauss_newton_step(pt, vb, Y, cst, self.lam,
+                                                                     self.nu, opts)
+                    self.ncg += used
+                    self.nfe += 1
+                else:
+                    pt, memory, trials = _lbfgs_step(pt, vb, Y, cst, memory,
+                                                     int(opts["memory"]))
+                    self.nfe += trials
+                self.it += 1
+                self.pt = pt
+                theta = pt.optimality
+                self.hist.append((time.perf_counter() - self.t0, pt.energy))
+                if self.callback is not None:
+                    self.callback(self.it, pt.energy)
+                if not np.isfinite(pt.energy):
+                    self.status, self.message = Status.NUMERICAL_TROUBLE, "energy not finite"
+                    break
+        except _Stop as stop:  # the iteration whose line search failed took no step
+            if theta * pt.energy <= ROUNDING * yy:
+                # the decrease one more ALS half-step would give is below what E's own
+                # evaluation (a difference of Gram terms) can show: converged to rounding
+                self.status, self.message = \
+                    Status.SUCCESS, "no decrease left above the rounding level of E"
+            else:
+                self.status, self.message = Status.NUMERICAL_TROUBLE, str(stop)
+
+
 def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     """Variable projection on a problem with the ``flat_bilinear_lsq`` structure.
 
@@ -313,72 +388,51 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
             "max_iter": 0 if 0 < frac < 1 else int(opts["als_warmup_iter"]), "tol": 0.0,
             "warmup_fraction": frac, "warmup_iter": int(opts["als_warmup_iter"]),
             "warmup_min_vertices": int(opts["warmup_min_vertices"]),
-            "max_time": float(opts["max_time"]), "seed": int(opts["seed"])}, x0=x0)
+            "max_time": float(opts["max_time"]), "seed": int(opts["seed"]),
+            "principal_rtol": float(opts["principal_rtol"])}, x0=x0)
         if r.objective < hist[0][1]:
             W = to_W(r.x)
             hist.append((time.perf_counter() - t0, r.objective))
         als_note = f"an ALS start ({r.message})"
     gn = opts["method"] == "gauss-newton"
-    sub_note = ""
+    # the iterations on the data's principal coordinates (E gets what they leave out)
+    pc = st.principal_coordinates(float(opts["principal_rtol"]) * hist[0][1])
     cst = flat_constants(vb, Y)
+    if pc is None:
+        Yw, cw, tail = Y, cst, 0.0
+    else:
+        Yw, cw, tail = pc.Y, flat_constants(vb, pc.Y), pc.tail
+        W = pc.reduce(W)
     W = orthonormal_flat(W)
     start = None  # the flat solve at W, when the subsample phase compared it
+    sub_note = ""
     if not gn:
-        Ws, n_sub_it, sub_note = _subsample_phase(W, vb, Y, opts, deadline)
+        Ws, n_sub_it, sub_note = _subsample_phase(W, vb, Yw, opts, deadline, tail)
         if n_sub_it:  # kept only if it helped the whole problem
             Ws = orthonormal_flat(Ws)
-            at_sub, start = _solved(Ws, vb, Y, cst), _solved(W, vb, Y, cst)
+            at_sub, start = _solved(Ws, vb, Yw, cw, tail=tail), _solved(W, vb, Yw, cw, tail=tail)
             if at_sub[1] < start[1]:
                 W, start = Ws, at_sub
                 hist.append((time.perf_counter() - t0, at_sub[1]))
             else:
                 sub_note += " (not kept: no lower on all vertices)"
-    pt = _Point(W, vb, Y, cst, hessian=gn, solved=start)
-    tol = float(opts["tol"])
-    memory, lam, nu = [], float(opts["lambda_init"]), 2.0
-    status, message, it, nfe, ncg = Status.ITERATION_LIMIT, "iteration limit", 0, 1, 0
-    theta = pt.optimality
-    try:
-        for it in range(1, int(opts["max_iter"]) + 1):
-            if theta < tol:
-                it -= 1
-                status, message = Status.SUCCESS, f"optimality {theta:.2e} < tol {tol:g}"
-                break
-            if pt.energy <= 1e-30 * Y.size:
-                it -= 1
-                status, message = Status.SUCCESS, "exact fit"
-                break
-            if time.perf_counter() > deadline:
-                it -= 1
-                status, message = Status.TIME_LIMIT, f"time limit {opts['max_time']:g} s"
-                break
-            if gn:
-                pt, lam, nu, used = _gauss_newton_step(pt, vb, Y, cst, lam, nu, opts)
-                ncg += used
-                nfe += 1
-            else:
-                pt, memory, trials = _lbfgs_step(pt, vb, Y, cst, memory, int(opts["memory"]))
-                nfe += trials
-            theta = pt.optimality
-            hist.append((time.perf_counter() - t0, pt.energy))
-            if callback is not None:
-                callback(it, pt.energy)
-            if not np.isfinite(pt.energy):
-                status, message = Status.NUMERICAL_TROUBLE, "energy not finite"
-                break
-        else:
-            if theta < tol:
-                status, message = Status.SUCCESS, f"optimality {theta:.2e} < tol {tol:g}"
-    except _Stop as stop:
-        it -= 1  # the iteration whose line search failed took no step
-        if theta * pt.energy <= ROUNDING * float(cst.yy.sum()):
-            # the decrease one more ALS half-step would give is below what E's own
-            # evaluation (a difference of Gram terms) can show: converged to rounding
-            status, message = Status.SUCCESS, "no decrease left above the rounding level of E"
-        else:
-            status, message = Status.NUMERICAL_TROUBLE, str(stop)
+    pt = _Point(W, vb, Yw, cw, hessian=gn, solved=start, tail=tail)
+    run = _Run(opts, deadline, callback, hist, t0)
+    # on principal coordinates until the energy they leave out would matter
+    run.iterate(pt, vb, Yw, cw, float(cst.yy.sum()), floor=tail / PRINCIPAL_ACCEPT)
+    pc_note = ""
+    if pc is not None:
+        n_reduced = run.it
+        if run.status is not Status.NUMERICAL_TROUBLE:
+            # judged (and, when not converged by the full measure, finished) on all the data
+            run.iterate(_Point(orthonormal_flat(pc.lift(run.pt.W)), vb, Y, cst, hessian=gn),
+                        vb, Y, cst, float(cst.yy.sum()))
+        pc_note = (f"; {n_reduced} iterations on {pc.U.shape[1]} of {Y.shape[1]} principal "
+                   f"coordinates of the data, {run.it - n_reduced} on all")
+    pt, it, nfe, ncg, lam, theta = run.pt, run.it, run.nfe, run.ncg, run.lam, run.pt.optimality
+    status, message = run.status, run.message
     extra = f"; {ncg} CG iterations, lambda {lam:.1e}" if gn else ""
-    message += f" (optimality {theta:.2e}, after {als_note}{sub_note}{extra})"
+    message += f" (optimality {theta:.2e}, after {als_note}{sub_note}{extra}{pc_note})"
     seconds = time.perf_counter() - t0
     try:
         x = to_x(pt.W)
@@ -421,14 +475,15 @@ def subsample_size(N, H, opts):
     return n_sub
 
 
-def _subsample_phase(W, vb, Y, opts, deadline):
+def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
     """L-BFGS on the ALS warm-up's vertex subsample from ``W``: the flat (12P, H), the
     iterations done and a note for the message ("" when the phase did not run).
 
     The same random subsample (``als_warmup_fraction``, ``seed``) as the ALS
     start, of :func:`subsample_size` vertices (skipped at 0); ``sub_iter``
     iterations at most, fewer if its own optimality falls below ``tol`` or
-    the time runs out. Its iterations cost about the fraction of
+    the time runs out (``tail``: the energy principal coordinates leave
+    out of all the vertices). Its iterations cost about the fraction of
     the full ones and cover the long, flat valley that the full iterations
     would otherwise crawl along.
     """
@@ -439,7 +494,7 @@ def _subsample_phase(W, vb, Y, opts, deadline):
     idx = np.sort(np.random.default_rng(int(opts["seed"])).permutation(N)[:n_sub])
     vs, Ys = vb[idx], Y[idx]
     cs = flat_constants(vs, Ys)
-    pt = _Point(orthonormal_flat(W), vs, Ys, cs)
+    pt = _Point(orthonormal_flat(W), vs, Ys, cs, tail=tail * n_sub / N)
     memory, it = [], 0
     for it in range(1, int(opts["sub_iter"]) + 1):
         if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
@@ -464,10 +519,11 @@ def _lbfgs_step(pt, vb, Y, cst, memory, m):
     while True:
         trials += 1
         Wt = orthonormal_flat(pt.W + step * d.reshape(pt.W.shape))
-        solved = _solved(Wt, vb, Y, cst)  # the energy first: a rejected trial needs no gradient
+        # the energy first: a rejected trial needs no gradient
+        solved = _solved(Wt, vb, Y, cst, tail=pt.tail)
         # E = sum ||r||^2 has gradient 2 g
         if solved[1] <= pt.energy + ARMIJO * 2.0 * step * gd:
-            new = _Point(Wt, vb, Y, cst, solved=solved)
+            new = _Point(Wt, vb, Y, cst, solved=solved, tail=pt.tail)
             break
         step *= 0.5
         if step < MIN_STEP:
@@ -489,10 +545,10 @@ def _gauss_newton_step(pt, vb, Y, cst, lam, nu, opts):
     d, used = _pcg(pt, lam, int(opts["cg_max_iter"]), float(opts["cg_tol"]))
     pred = -(2.0 * float(np.vdot(pt.g, d)) + float(np.vdot(d, pt.gauss_newton(d))))
     Wt = pt.W + d.reshape(pt.W.shape)
-    Et = float(_flat_solve(Wt, vb, Y, RIDGE, cst)[1].sum())
+    Et = float(_flat_solve(Wt, vb, Y, RIDGE, cst)[1].sum()) + pt.tail
     rho = (pt.energy - Et) / pred if pred > 0 else -1.0
     if rho > 1e-4 and np.isfinite(Et):
-        pt = _Point(orthonormal_flat(Wt), vb, Y, cst, hessian=True)
+        pt = _Point(orthonormal_flat(Wt), vb, Y, cst, hessian=True, tail=pt.tail)
         lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         nu = 2.0
     else:
