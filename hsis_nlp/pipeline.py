@@ -86,7 +86,7 @@ MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
 #: warm-started there, finishes a final round only when the barrier stops short of ``tol``
 #: (much faster iterations on the same working sets). The final barrier solve may take 600
 #: iterations: cut earlier, IPOPT went on far longer from its unconverged point (TUNING.md)
-MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 30, "mu_init": 1e-2}
+MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 15, "mu_init": 1e-2}
 MVES_BARRIER_WARM = {"mu_init": 1e-4}
 MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 600, "mu_init": 1e-5}
 MVES_ROUNDS = ("barrier", "ipopt")
