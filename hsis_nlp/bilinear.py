@@ -218,8 +218,20 @@ def _augmented_gram(W, vb, Y, constants=None):
     """
     if constants is None:
         constants = flat_constants(vb, Y)
-    vbT, vvT, yy = constants
-    N = vbT.shape[1]
+    coef, lin = _gram_parts(W, Y, constants)
+    H = W.shape[1]
+    off = _packed_layout(H)[0]
+    Ap = coef @ constants.vvT
+    Ap[off[1:] - 1] -= lin  # the last row of each column: (H-1, j)
+    Ap[off[H] - 1] += constants.yy
+    return Ap
+
+
+def _gram_parts(W, Y, constants):
+    """The two parts of :func:`_augmented_gram`: ``coef`` (H(H+1)/2 + 1, 10), whose
+    product with ``vvT`` is the quadratic part (and the trace row), and ``lin`` (H, N),
+    the linear part to subtract from the last row of each packed column."""
+    vbT = constants.vbT
     H = W.shape[1]
     k = H - 1
     off, rows, cols = _packed_layout(H)
@@ -232,15 +244,41 @@ def _augmented_gram(W, vb, Y, constants=None):
     coef[:T] = (Q + Q.transpose(2, 1, 0, 3))[_PAIR_C, rows[:, None], _PAIR_D, cols[:, None]]
     coef[:T, _PAIR_C == _PAIR_D] *= 0.5
     coef[T] = coef[off[:k]].sum(axis=0)  # trace of the M^T M block
-    Ap = coef @ vvT
     X = F.T @ Y.T  # (4H, N): [B_c, p_c]^T y_i
     lin = X[:H] * vbT[0]
     for c in range(1, 4):
         lin += X[c * H:(c + 1) * H] * vbT[c]
     lin[k] *= 2.0
-    Ap[off[1:] - 1] -= lin  # the last row of each column: (H-1, j)
-    Ap[T - 1] += yy
-    return Ap
+    return coef, lin
+
+
+def _gram_schur_solve(W, vb, Y, constants, ridge):
+    """:func:`_packed_schur_solve` of :func:`_augmented_gram` with ``delta = ridge trace
+    + 1e-300``: rows ``[1, x, 1]`` (H+1, N) and the Schur complements (N,).
+
+    The compiled kernel builds each vertex's matrix where it is eliminated, a block of
+    vertices at a time, so the (H(H+1)/2, N) array is never written; numpy's path forms
+    it and calls :func:`_packed_schur_solve`.
+    """
+    if constants is None:
+        constants = flat_constants(vb, Y)
+    H = W.shape[1]
+    lib = _compiled_kernels()
+    if lib is None:
+        Ap = _augmented_gram(W, vb, Y, constants)
+        return _packed_schur_solve(Ap[:-1], H, ridge * Ap[-1] + 1e-300)
+    import ctypes
+
+    coef, lin = _gram_parts(W, Y, constants)
+    N = constants.vbT.shape[1]
+    vvT = np.ascontiguousarray(constants.vvT, dtype=np.float64)
+    yy = np.ascontiguousarray(constants.yy, dtype=np.float64)
+    ones_x_one, e = np.empty((H + 1, N)), np.empty(N)
+    if lib.hsis_gram_schur_solve(*(ctypes.c_void_p(a.ctypes.data) for a in (coef, vvT, lin, yy)),
+                                 N, H, float(ridge), ctypes.c_void_p(ones_x_one.ctypes.data),
+                                 ctypes.c_void_p(e.ctypes.data)) < 0:
+        raise MemoryError("closest flat: the kernel could not allocate its work arrays")
+    return ones_x_one, e
 
 
 def _compiled_kernels():
@@ -407,9 +445,7 @@ def _flat_solve(W, vb, Y, ridge=1e-12, constants=None):
     Wq, R, c = orthonormal_gauge(W)
     d = np.abs(np.diag(R))
     gauge = H > 1 and d.min() > 1e-12 * max(d.max(), 1e-300)
-    Ap = _augmented_gram(Wq if gauge else W, vb, Y, constants)
-    delta = ridge * Ap[-1] + 1e-300
-    ones_z_one, energy = _packed_schur_solve(Ap[:-1], H, delta)
+    ones_z_one, energy = _gram_schur_solve(Wq if gauge else W, vb, Y, constants, ridge)
     if gauge:
         zq = ones_z_one[1:H]
         zq -= c[:, None]

@@ -80,6 +80,24 @@ def test_the_compiled_and_numpy_batched_solves_agree():
                                    atol=1e-12 * np.abs(a2[:, reg]).max())
 
 
+@pytest.mark.parametrize("H", [1, 2, 5, 20])
+def test_the_fused_gram_solve_is_the_packed_solve_of_the_augmented_gram(H):
+    # the kernel that builds each vertex's matrix where it eliminates it gives what forming
+    # _augmented_gram and eliminating it gives (N not a multiple of its block of vertices)
+    from hsis_nlp import bilinear
+
+    rng = np.random.default_rng(11)
+    W, vb, Y = _problem(rng, N=53, P=4, H=H)
+    cst = flat_constants(vb, Y)
+    Ap = bilinear._augmented_gram(W, vb, Y, cst)
+    x_ref, e_ref = bilinear._packed_schur_solve(Ap[:-1], H, 1e-9 * Ap[-1] + 1e-300)
+    assert bilinear._compiled_kernels() is not None, "the C kernels did not build"
+    x, e = bilinear._gram_schur_solve(W, vb, Y, cst, 1e-9)
+    np.testing.assert_allclose(x, x_ref, rtol=1e-10, atol=1e-12 * np.abs(x_ref).max())
+    np.testing.assert_allclose(e, e_ref, rtol=1e-10, atol=1e-12 * np.abs(e_ref).max())
+    assert (x[0] == 1).all() and (x[H] == 1).all()
+
+
 def test_a_nan_pivot_gives_nan_through_both_batched_solves():
     # the C kernel floored a NaN pivot to delta / 2 (finite garbage); numpy's keeps the NaN
     from hsis_nlp import bilinear

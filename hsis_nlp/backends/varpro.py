@@ -59,7 +59,7 @@ import time
 import numpy as np
 
 from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _augmented_gram, _flat_solve, \
-    _packed_layout, _packed_schur_solve, flat_constants
+    _gram_schur_solve, _packed_layout, _packed_schur_solve, flat_constants
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -210,6 +210,9 @@ def _solved(W, vb, Y, cst, hessian=False, tail=0.0):
     H = W.shape[1]
     k = H - 1
     N = vb.shape[0]
+    if not (hessian and k):
+        ones_z_one, energy = _gram_schur_solve(W, vb, Y, cst, RIDGE)
+        return ones_z_one, float(np.maximum(energy, 0.0).sum()) + tail, None
     Ap = _augmented_gram(W, vb, Y, cst)
     delta = RIDGE * Ap[-1] + 1e-300
     Minv = None

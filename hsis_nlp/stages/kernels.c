@@ -630,6 +630,44 @@ static inline void block_fmadd(double *restrict v, const double *restrict f,
     for (int b = 0; b < VB; b++) v[b] += f[b] * g[b];
 }
 
+/* the elimination and back substitution of one block of VB interleaved matrices L (dl the
+ * ridges, fl their halves: the pivot floors; r scratch of VB); xs (n VB) gets [x, 1] */
+static void schur_block(double *L, const i64 *off, i64 n, const double *dl, const double *fl,
+                        double *r, double *xs) {
+    for (i64 j = 0; j < n - 1; j++) {
+        double *col = L + off[j] * VB;
+        for (i64 b = 0; b < VB; b++) {
+            double d = col[b] + dl[b];
+            d = sqrt(d < fl[b] ? fl[b] : d); /* a NaN stays NaN, as np.maximum */
+            col[b] = d;
+            r[b] = 1.0 / d;
+        }
+        for (i64 a = 1; a < n - j; a++) block_scale(col + a * VB, r);
+        for (i64 m = j + 1; m < n; m++) {
+            double *cm = L + off[m] * VB;
+            const double *f = col + (m - j) * VB;
+            for (i64 a = 0; a < n - m; a++) block_fnmadd(cm + a * VB, f, col + (m - j + a) * VB);
+        }
+    }
+    for (i64 b = 0; b < VB; b++) xs[(n - 1) * VB + b] = 1.0;
+    for (i64 j = n - 2; j >= 0; j--) {
+        const double *col = L + off[j] * VB;
+        double v[VB] = {0.0};
+        for (i64 a = 1; a < n - j; a++) block_fmadd(v, col + a * VB, xs + (j + a) * VB);
+        for (i64 b = 0; b < VB; b++) xs[j * VB + b] = -(v[b] / col[b]);
+    }
+}
+
+/* padding lanes b >= nb of a block: identity matrices, unit ridge */
+static void pad_block(double *L, const i64 *off, i64 n, i64 T, i64 nb, double *dl, double *fl) {
+    for (i64 b = nb; b < VB; b++) {
+        for (i64 t = 0; t < T; t++) L[t * VB + b] = 0.0;
+        for (i64 j = 0; j < n; j++) L[off[j] * VB + b] = 1.0;
+        dl[b] = 1.0;
+        fl[b] = 0.5;
+    }
+}
+
 int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, double *out) {
     const i64 T = n * (n + 1) / 2;
     if (n < 1) return 0; /* no matrices to eliminate (callers pass n >= 1) */
@@ -649,43 +687,80 @@ int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, doubl
         for (i64 i0 = 0; i0 < N; i0 += VB) {
             if (!L || !off) continue;
             const i64 nb = N - i0 < VB ? N - i0 : VB;
-            for (i64 t = 0; t < T; t++) {
+            for (i64 t = 0; t < T; t++)
                 for (i64 b = 0; b < nb; b++) L[t * VB + b] = Ap[t * N + i0 + b];
-                for (i64 b = nb; b < VB; b++) L[t * VB + b] = 0.0; /* padding: identity */
-            }
-            for (i64 b = 0; b < VB; b++) {
-                dl[b] = b < nb ? delta[i0 + b] : 1.0;
+            for (i64 b = 0; b < nb; b++) {
+                dl[b] = delta[i0 + b];
                 fl[b] = 0.5 * dl[b];
             }
-            for (i64 b = nb; b < VB; b++)
-                for (i64 j = 0; j < n; j++) L[off[j] * VB + b] = 1.0;
-            for (i64 j = 0; j < n - 1; j++) {
-                double *col = L + off[j] * VB;
-                for (i64 b = 0; b < VB; b++) {
-                    double d = col[b] + dl[b];
-                    d = sqrt(d < fl[b] ? fl[b] : d); /* a NaN stays NaN, as np.maximum */
-                    col[b] = d;
-                    r[b] = 1.0 / d;
-                }
-                for (i64 a = 1; a < n - j; a++) block_scale(col + a * VB, r);
-                for (i64 m = j + 1; m < n; m++) {
-                    double *cm = L + off[m] * VB;
-                    const double *f = col + (m - j) * VB;
-                    for (i64 a = 0; a < n - m; a++) block_fnmadd(cm + a * VB, f, col + (m - j + a) * VB);
-                }
-            }
-            for (i64 b = 0; b < VB; b++) xs[(n - 1) * VB + b] = 1.0;
-            for (i64 j = n - 2; j >= 0; j--) {
-                const double *col = L + off[j] * VB;
-                double v[VB] = {0.0};
-                for (i64 a = 1; a < n - j; a++) block_fmadd(v, col + a * VB, xs + (j + a) * VB);
-                for (i64 b = 0; b < VB; b++) xs[j * VB + b] = -(v[b] / col[b]);
-            }
+            pad_block(L, off, n, T, nb, dl, fl);
+            schur_block(L, off, n, dl, fl, r, xs);
             for (i64 b = 0; b < nb; b++) out[i0 + b] = 1.0;
             for (i64 j = 0; j < n; j++)
                 for (i64 b = 0; b < nb; b++) out[(j + 1) * N + i0 + b] = xs[j * VB + b];
             for (i64 t = 0; t < T; t++)
                 for (i64 b = 0; b < nb; b++) Ap[t * N + i0 + b] = L[t * VB + b];
+        }
+        free(L);
+        free(off);
+    }
+    return failed ? -1 : 0;
+}
+
+/* bilinear._gram_schur_solve: hsis_packed_schur_solve of augmented Gram matrices that are
+ * built a block at a time and never stored: entry t of vertex i is
+ * sum_q coef[t, q] vvT[q, i] (coef (T + 1, 10), its row T the trace of A), less lin[j, i]
+ * in the last entry of column j (lin (n, N)), plus yy[i] in the last entry; the ridge is
+ * ridge * trace + 1e-300. out (n + 1, N) as there; e (N) the Schur complements. */
+int hsis_gram_schur_solve(const double *coef, const double *vvT, const double *lin,
+                          const double *yy, i64 N, i64 n, double ridge, double *out,
+                          double *e) {
+    const i64 T = n * (n + 1) / 2;
+    if (n < 1) return 0;
+    int failed = 0;
+#pragma omp parallel reduction(| : failed)
+    {
+        double *L = malloc(sizeof(double) * (size_t)((T + n + 4) * VB));
+        i64 *off = malloc(sizeof(i64) * (size_t)(n + 1));
+        if (!L || !off) failed = 1;
+        double *xs = L ? L + T * VB : NULL, *dl = xs ? xs + n * VB : NULL;
+        double *r = dl ? dl + VB : NULL, *fl = r ? r + VB : NULL;
+        double *vv = fl ? fl + VB : NULL;
+        if (off) {
+            off[0] = 0;
+            for (i64 j = 0; j < n; j++) off[j + 1] = off[j] + (n - j);
+        }
+#pragma omp for schedule(dynamic, 4)
+        for (i64 i0 = 0; i0 < N; i0 += VB) {
+            if (!L || !off) continue;
+            const i64 nb = N - i0 < VB ? N - i0 : VB;
+            double V[10][VB];
+            for (int q = 0; q < 10; q++)
+                for (i64 b = 0; b < VB; b++) V[q][b] = b < nb ? vvT[q * N + i0 + b] : 0.0;
+            for (i64 t = 0; t <= T; t++) {
+                const double *c = coef + t * 10;
+                double *y = t < T ? L + t * VB : vv;
+                for (i64 b = 0; b < VB; b++) y[b] = c[0] * V[0][b];
+                for (int q = 1; q < 10; q++)
+                    for (i64 b = 0; b < VB; b++) y[b] += c[q] * V[q][b];
+            }
+            for (i64 j = 0; j < n; j++) {
+                double *y = L + (off[j + 1] - 1) * VB;
+                for (i64 b = 0; b < nb; b++) y[b] -= lin[j * N + i0 + b];
+            }
+            for (i64 b = 0; b < nb; b++) {
+                L[(T - 1) * VB + b] += yy[i0 + b];
+                dl[b] = ridge * vv[b] + 1e-300;
+                fl[b] = 0.5 * dl[b];
+            }
+            pad_block(L, off, n, T, nb, dl, fl);
+            schur_block(L, off, n, dl, fl, r, xs);
+            for (i64 b = 0; b < nb; b++) {
+                out[i0 + b] = 1.0;
+                e[i0 + b] = L[(T - 1) * VB + b];
+            }
+            for (i64 j = 0; j < n; j++)
+                for (i64 b = 0; b < nb; b++) out[(j + 1) * N + i0 + b] = xs[j * VB + b];
         }
         free(L);
         free(off);

@@ -39,6 +39,7 @@ _SIGNATURES = {
     "hsis_max_trace_rotations": (None, [_P, _P, _I]),
     "hsis_procrustes_sweeps": (ctypes.c_int, [_P, _P, _P, _I, _I, _P, _I, _I]),
     "hsis_packed_schur_solve": (ctypes.c_int, [_P, _I, _I, _P, _P]),
+    "hsis_gram_schur_solve": (ctypes.c_int, [_P, _P, _P, _P, _I, _I, ctypes.c_double, _P, _P]),
     "hsis_simplex_qps": (ctypes.c_int, [_P, _P, _I, _I, _I, ctypes.c_double, _P, _P, _P]),
 }
 
