@@ -57,10 +57,10 @@ FLAT_DEFAULTS = {
     "alternating": {"max_iter": 10, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
                     "warmup_iter": 250},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
-    # L-BFGS after a short ALS start and L-BFGS on its subsample, up to 200 iterations on
-    # every vertex unless it converges first
+    # L-BFGS after a short ALS start and up to 600 L-BFGS iterations on its subsample, then
+    # up to 120 on every vertex unless it converges first
     # (tol on the optimality measure; see TUNING.md)
-    "varpro": {"max_time": 60.0, "max_iter": 200},
+    "varpro": {"max_time": 60.0, "max_iter": 120, "sub_iter": 600},
 }
 #: the closest flat's back-end of a dense rig: variable projection (a lower flat than ALS
 #: in the same time on every shared case, results/flat-benchmark.md); of a K-sparse or
