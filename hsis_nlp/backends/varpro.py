@@ -50,7 +50,11 @@ back-end starts with ALS sweeps on a subsample of the vertices
 (``als_warmup_iter``, ``als_warmup_fraction``), which are cheap and cover
 the first, steep part, then (L-BFGS only) up to ``sub_iter`` L-BFGS
 iterations on the same subsample, each costing about that fraction of a
-full one, before the iterations on every vertex.
+full one, before the iterations on every vertex. Every phase works on the
+data's principal coordinates when some directions of the poses hold
+almost none of the energy (``principal_rtol``,
+:func:`~hsis_nlp.bilinear.principal_coordinates`), and the result is
+judged, and if need be finished, on all the data.
 """
 
 import difflib
@@ -362,7 +366,13 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     (L-BFGS iterations on that subsample before the full ones, on a
     subsample of at least ``warmup_min_vertices`` and 4H vertices; 0 for
     none: with ``als_warmup_iter=0`` too the iterations start at ``x0``),
-    ``cg_max_iter``, ``cg_tol``, ``lambda_init`` (Gauss-Newton).
+    ``cg_max_iter``, ``cg_tol``, ``lambda_init`` (Gauss-Newton),
+    ``principal_rtol`` (every phase on the data's principal coordinates,
+    :func:`~hsis_nlp.bilinear.principal_coordinates`, dropping directions
+    that hold at most this fraction of the start's energy; the iterations
+    go on with all the data once that energy is more than
+    :data:`~hsis_nlp.bilinear.PRINCIPAL_ACCEPT` of the energy reached, and
+    the result is judged there; 0 for none).
     ``callback(iteration, energy)`` after every iteration.
     """
     if not accepts(problem):
@@ -423,22 +433,24 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     run = _Run(opts, deadline, callback, hist, t0)
     # on principal coordinates until the energy they leave out would matter
     run.iterate(pt, vb, Yw, cw, float(cst.yy.sum()), floor=tail / PRINCIPAL_ACCEPT)
-    pc_note = ""
+    pc_note, W = "", run.pt.W
     if pc is not None:
         n_reduced = run.it
+        W = pc.lift(W)
         if run.status is not Status.NUMERICAL_TROUBLE:
             # judged (and, when not converged by the full measure, finished) on all the data
-            run.iterate(_Point(orthonormal_flat(pc.lift(run.pt.W)), vb, Y, cst, hessian=gn),
-                        vb, Y, cst, float(cst.yy.sum()))
+            run.iterate(_Point(orthonormal_flat(W), vb, Y, cst, hessian=gn), vb, Y, cst,
+                        float(cst.yy.sum()))
+            W = run.pt.W
         pc_note = (f"; {n_reduced} iterations on {pc.U.shape[1]} of {Y.shape[1]} principal "
                    f"coordinates of the data, {run.it - n_reduced} on all")
-    pt, it, nfe, ncg, lam, theta = run.pt, run.it, run.nfe, run.ncg, run.lam, run.pt.optimality
+    it, nfe, ncg, lam, theta = run.it, run.nfe, run.ncg, run.lam, run.pt.optimality
     status, message = run.status, run.message
     extra = f"; {ncg} CG iterations, lambda {lam:.1e}" if gn else ""
     message += f" (optimality {theta:.2e}, after {als_note}{sub_note}{extra}{pc_note})"
     seconds = time.perf_counter() - t0
     try:
-        x = to_x(pt.W)
+        x = to_x(W)
     except Exception as exc:  # the flat left the chart: report, keep the start
         return Result(x=x0, objective=problem.evaluate(x0),
                       constraint_violation=problem.constraint_violation(x0),
