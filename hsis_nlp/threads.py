@@ -66,3 +66,40 @@ def limited_threads(n):
     finally:
         if lib is not None and before is not None:
             lib.openblas_set_num_threads(int(before))
+
+
+_BLAS = None
+
+
+def _blas_controllers():
+    """threadpoolctl's controllers of the BLAS libraries loaded now (found once)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = [c for c in ThreadpoolController().lib_controllers if c.user_api == "blas"]
+    return _BLAS
+
+
+@contextlib.contextmanager
+def blas_threads(n):
+    """Run the block with ``n`` threads (at most one per core) in numpy's and scipy's BLAS,
+    then restore the counts.
+
+    For a large factorisation inside a region limited to one thread
+    (:func:`limited_threads`); setting the counts costs about a microsecond.
+
+    Parameters
+    ----------
+    n : int
+    """
+    libs = _blas_controllers()
+    n = max(1, min(int(n), os.cpu_count() or 1))
+    before = [c.get_num_threads() for c in libs]
+    try:
+        for c in libs:
+            c.set_num_threads(n)
+        yield
+    finally:
+        for c, b in zip(libs, before):
+            c.set_num_threads(b)

@@ -39,3 +39,23 @@ def test_compare_limits_casadi_openblas_too():
             progress=lambda row: seen.append(lib.openblas_get_num_threads()))
     assert seen == [1]
     assert lib.openblas_get_num_threads() == before
+
+
+def test_blas_threads_sets_the_count_inside_a_limited_block_and_restores_it():
+    import scipy.linalg.lapack  # noqa: F401  (scipy's own BLAS loaded too)
+
+    from hsis_nlp.threads import blas_threads
+
+    import os
+
+    two = min(2, os.cpu_count() or 1)  # at most one per core
+    with limited_threads(1):
+        with blas_threads(2):
+            assert all(n == two for n in _numpy_blas_threads())
+        assert all(n == 1 for n in _numpy_blas_threads())
+        try:
+            with blas_threads(2):
+                raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            pass
+        assert all(n == 1 for n in _numpy_blas_threads())

@@ -37,6 +37,7 @@ from scipy.linalg.lapack import dpotrf, dpotrs
 from ..errors import SolverError
 from ..problem import MvesPairs
 from ..result import Result, Status
+from ..threads import blas_threads
 from .options import check_options as _check_options
 
 #: every option and its default (see :func:`solve`)
@@ -62,6 +63,9 @@ ARMIJO = 1e-4
 ROUNDOFF = 10 * np.finfo(float).eps
 #: the line search gives up below this step (numerical trouble)
 MIN_STEP = 1e-14
+#: LAPACK threads of the Newton matrix's Cholesky factorisation from this order on (the
+#: rest of the stage runs BLAS on one thread; see TUNING.md)
+FACTOR_THREADS, FACTOR_THREADS_MIN_N = 2, 300
 #: inertia correction (IPOPT's): first delta, growth while small / large, decrease, bounds
 DELTA_FIRST, DELTA_GROW_SMALL, DELTA_GROW, DELTA_SHRINK = 1e-4, 100.0, 8.0, 3.0
 DELTA_MIN, DELTA_MAX = 1e-20, 1e20
@@ -352,7 +356,8 @@ def _regularised_cholesky(K, delta, G=None):
             else:
                 Gm = G() if callable(G) else G
                 Gm = Gm + 1e-12 * max(float(np.abs(np.diag(Gm)).max()), 1e-300) * np.eye(n)
-        L, info = dpotrf(K + d * Gm if d > 0 else K, lower=1, clean=1)
+        with blas_threads(FACTOR_THREADS if n >= FACTOR_THREADS_MIN_N else 1):
+            L, info = dpotrf(K + d * Gm if d > 0 else K, lower=1, clean=1)
         if info == 0 and np.isfinite(np.diag(L)).all():
             return L, d
         if d >= top:
