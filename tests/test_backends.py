@@ -645,6 +645,12 @@ def test_barrier_newton_matrix_is_the_pairs_gauss_newton_part_plus_the_logdet_he
     theta = rng.standard_normal((k, H)) + 3 * np.eye(k, H)
     Ai = np.linalg.inv(theta[:, :k])
     K = _newton_matrix(_pair_grams(sig, Z, mask), Ai)
+    # the facets' rows kept through a solve give the same sums, as does the unmasked sum
+    # (sig is zero off the mask)
+    from hsis_nlp.backends.barrier import _facet_rows
+
+    np.testing.assert_allclose(_pair_grams(sig, Z, mask, _facet_rows(Z, mask)),
+                               _pair_grams(sig, Z), rtol=1e-12, atol=1e-12)
     # J^T Sigma J from the Jacobian rows of the pairs: w_ih = theta_h . zh_i (h < k),
     # w_ik = 1 - sum_h theta_h . zh_i; theta flattened row-major
     Kc = np.zeros((k * H, k * H))

@@ -144,6 +144,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
             raise SolverError("barrier: lam_g0 holds NaN or Inf; pass finite multipliers or none")
     theta = _theta_from_x(x0, H)
     Z = np.column_stack([z, np.ones(N)])
+    facet_rows = _facet_rows(Z, mask)
     t0 = time.perf_counter()
 
     def weights(th):
@@ -212,7 +213,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         phi = -ld - mu * log_barrier(W)
         Wsafe = np.where(mask, W, 1.0)
         sig = np.where(mask, lam / Wsafe, 0.0)
-        S = _pair_grams(sig, Z, mask)
+        S = _pair_grams(sig, Z, mask, facet_rows)
         K = _newton_matrix(S, Ai)
         ar = np.arange(k)
 
@@ -290,7 +291,23 @@ def _newton_matrix(S, Ai):
     return K
 
 
-def _pair_grams(sig, Z, mask=None):
+def _facet_rows(Z, mask):
+    """Per facet ``h``, the rows of its pairs and ``Z`` at them: the parts of
+    :func:`_pair_grams` that stay fixed through a solve (the mask does).
+
+    Parameters
+    ----------
+    Z : (N, H) float array
+    mask : (N, H) bool array
+
+    Returns
+    -------
+    list of (rows (n_h,) int array, Z[rows] (n_h, H) float array), one per facet
+    """
+    return [(rows, Z[rows]) for rows in (np.flatnonzero(mask[:, h]) for h in range(Z.shape[1]))]
+
+
+def _pair_grams(sig, Z, mask=None, facet_rows=None):
     """``S_h = sum_i sig_ih zh_i zh_i^T`` (H, H, H) without an (N, H^2) array.
 
     Parameters
@@ -301,16 +318,17 @@ def _pair_grams(sig, Z, mask=None):
     mask : (N, H) bool array, optional
         The pairs with ``sig_ih != 0``: each sum runs over its facet's pairs
         only (a working-set point brings the pairs of a few facets).
+    facet_rows : list, optional
+        :func:`_facet_rows` of ``Z`` and ``mask``, when already computed.
     """
     H = sig.shape[1]
     S = np.empty((H, H, H))
-    for h in range(H):
-        if mask is None:
+    if mask is None:
+        for h in range(H):
             np.dot(Z.T * sig[:, h], Z, out=S[h])
-        else:
-            rows = np.flatnonzero(mask[:, h])
-            Zr = Z[rows]
-            np.dot(Zr.T * sig[rows, h], Zr, out=S[h])
+        return S
+    for h, (rows, Zr) in enumerate(facet_rows or _facet_rows(Z, mask)):
+        np.dot(Zr.T * sig[rows, h], Zr, out=S[h])
     return S
 
 
