@@ -122,8 +122,8 @@ class PrincipalCoordinates(NamedTuple):
         return (self.U @ W.reshape(-1, 4 * H)).reshape(-1, H)
 
 
-def principal_coordinates(Y, max_tail):
-    r"""The closest-flat data in the fewest leading directions that lose at most ``rtol``.
+def principal_coordinates(Y, max_tail, min_rank=1, basis=None):
+    r"""The closest-flat data in the fewest leading directions that lose at most ``max_tail``.
 
     With ``U`` the leading eigenvectors of ``Y^T Y`` (3P, 3P) and ``G = U
     G_r`` (the flat's rows in ``span(U)``), vertex ``i``'s residual splits
@@ -133,17 +133,23 @@ def principal_coordinates(Y, max_tail):
     .. math:: E(U G_r) = E_r(G_r) + \|Y (I - U U^T)\|_F^2 ,
 
     where ``E_r`` is the energy of the data ``Y U`` (N, r). ``r`` is the
-    smallest rank with that tail at most ``max_tail``; a flat solver can
-    then work on 4r instead of 12P rows. It pays when the poses are
-    correlated (a periodic gait, a long sequence); the flat back-ends take
-    ``max_tail`` as a small fraction of their start's energy
-    (``principal_rtol``).
+    smallest rank with that tail at most ``max_tail``, and at least
+    ``min_rank``; a flat solver can then work on 4r instead of 12P rows. It
+    pays when the poses are correlated (a periodic gait, a long sequence);
+    the flat back-ends take ``max_tail`` as a small fraction of their
+    start's energy (``principal_rtol``) and ``min_rank`` as H, so that the
+    reduced flat keeps H independent rows in every homogeneous column (its
+    chart needs H - 1 of them).
 
     Parameters
     ----------
     Y : (N, 3P) float array
     max_tail : float
-        Largest energy left unexplained; 0 for no reduction.
+        Largest energy left unexplained; 0 (or not finite) for no reduction.
+    min_rank : int
+        Fewest directions kept.
+    basis : tuple, optional
+        :func:`principal_basis` of ``Y``, when already computed.
 
     Returns
     -------
@@ -151,15 +157,31 @@ def principal_coordinates(Y, max_tail):
         None when no direction can be dropped.
     """
     D = Y.shape[1]
-    if not max_tail > 0 or D < 2:
+    if D <= max(int(min_rank), 1) or not (np.isfinite(max_tail) and max_tail > 0):
         return None
-    lam, V = np.linalg.eigh(Y.T @ Y)  # ascending
+    lam, V = principal_basis(Y) if basis is None else basis
+    r = principal_rank(lam, max_tail, min_rank)
+    if r >= D:
+        return None
+    U = np.ascontiguousarray(V[:, D - r:][:, ::-1])
+    return PrincipalCoordinates(U, Y @ U, float(np.maximum(lam[:D - r], 0.0).sum()))
+
+
+def principal_basis(Y):
+    """Eigenvalues (ascending, (3P,)) and eigenvectors ((3P, 3P), columns) of ``Y^T Y``."""
+    return np.linalg.eigh(Y.T @ Y)
+
+
+def principal_rank(lam, max_tail, min_rank=1):
+    """The rank :func:`principal_coordinates` keeps: the fewest leading directions (at
+    least ``min_rank``) whose complement holds at most ``max_tail`` of the eigenvalues
+    ``lam`` (ascending); ``len(lam)`` when none can be dropped."""
+    D = lam.shape[0]
+    if not (np.isfinite(max_tail) and max_tail > 0):
+        return D
     tails = np.cumsum(np.maximum(lam, 0.0))  # tails[j]: energy of the j+1 smallest directions
-    dropped = min(int(np.searchsorted(tails, max_tail, side="right")), D - 1)
-    if dropped == 0:
-        return None
-    U = np.ascontiguousarray(V[:, dropped:][:, ::-1])
-    return PrincipalCoordinates(U, Y @ U, float(tails[dropped - 1]))
+    dropped = min(int(np.searchsorted(tails, max_tail, side="right")), D - max(int(min_rank), 1))
+    return D - max(dropped, 0)
 
 
 @functools.lru_cache(maxsize=None)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .bilinear import principal_coordinates
+from .bilinear import principal_basis, principal_coordinates, principal_rank
 from .errors import ProblemError
 
 
@@ -59,12 +59,20 @@ class BilinearLSQ:
     _principal: dict = field(default_factory=dict, repr=False, compare=False)
 
     def principal_coordinates(self, max_tail):
-        """:func:`~hsis_nlp.bilinear.principal_coordinates` of ``Y`` (or None), computed
-        once per ``max_tail`` (an absolute energy) and kept."""
-        key = float(max_tail)
-        if key not in self._principal:
-            self._principal[key] = principal_coordinates(self.Y, key)
-        return self._principal[key]
+        """:func:`~hsis_nlp.bilinear.principal_coordinates` of ``Y`` (or None) with at
+        least H directions. ``Y^T Y``'s eigenvectors are computed once and kept, and so is
+        the last reduction (the back-ends and their ALS start ask for the same rank)."""
+        if "basis" not in self._principal:
+            self._principal["basis"] = principal_basis(self.Y)
+        basis = self._principal["basis"]
+        r = principal_rank(basis[0], max_tail, self.n_handles)
+        if r >= self.Y.shape[1]:
+            return None
+        last = self._principal.get("last")
+        if last is None or last.U.shape[1] != r:
+            last = self._principal["last"] = principal_coordinates(
+                self.Y, max_tail, min_rank=self.n_handles, basis=basis)
+        return last
 
     def to_W(self, x):
         """``[p, B]`` (12P, H) of a point ``x`` (n,) of the problem."""

@@ -83,8 +83,8 @@ def _blas_controllers():
 
 @contextlib.contextmanager
 def blas_threads(n):
-    """Run the block with ``n`` threads (at most one per core) in numpy's and scipy's BLAS,
-    then restore the counts.
+    """Run the block with ``n`` threads (at most one per core it may run on) in numpy's and
+    scipy's BLAS, then restore the counts.
 
     For a large factorisation inside a region limited to one thread
     (:func:`limited_threads`); setting the counts costs about a microsecond.
@@ -94,7 +94,11 @@ def blas_threads(n):
     n : int
     """
     libs = _blas_controllers()
-    n = max(1, min(int(n), os.cpu_count() or 1))
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover (not Linux)
+        cores = os.cpu_count() or 1
+    n = max(1, min(int(n), cores))
     before = [c.get_num_threads() for c in libs]
     try:
         for c in libs:

@@ -714,3 +714,51 @@ def test_flat_back_ends_work_on_the_principal_coordinates_of_the_data(repeated_p
         W = orthonormal_flat(st.to_W(coarse.x))
         assert _Point(W, st.vb, st.Y, flat_constants(st.vb, st.Y)).optimality < 1e-9
         assert coarse.objective == pytest.approx(full.objective, rel=0.02)
+
+
+@pytest.mark.parametrize("solver", ["alternating", "varpro"])
+@pytest.mark.parametrize("kind", ["rank one", "zero"])
+def test_flat_back_ends_keep_at_least_H_principal_directions(solver, kind):
+    # data of rank one (or none): dropping all but a direction or two would leave the flat
+    # fewer rows than its H - 1 basis vectors and its chart need; at least H are kept
+    from hsis_nlp.stages.closest_flat import closest_flat_problem
+
+    rng = np.random.default_rng(0)
+    N, P, H = 300, 2, 6
+    rest = rng.standard_normal((N, 3))
+    poses = rng.standard_normal(N)[None, :, None] * rng.standard_normal((P, 1, 3))
+    if kind == "zero":
+        poses = np.zeros((P, N, 3))
+    problem = closest_flat_problem(rest, poses, H, rng.standard_normal((12 * P, H)),
+                                   compile=False)
+    assert problem.structure.principal_coordinates(1e300) is None  # 3P = 6 = H: no room
+    r = solve(problem, solver, {"max_iter": 20})
+    plain = solve(problem, solver, {"max_iter": 20, "principal_rtol": 0})
+    # the same run as without the reduction (on zero data ALS's flat collapses, which
+    # the chart reports, with or without it)
+    assert r.status is plain.status and np.isfinite(r.objective), r.message
+    assert r.objective == pytest.approx(plain.objective, abs=1e-12)
+    if kind == "rank one":
+        assert r.status is not Status.ERROR, r.message
+
+
+def test_flat_principal_coordinates_are_computed_once_per_problem(repeated_poses_flat):
+    st = repeated_poses_flat.structure
+    a = st.principal_coordinates(1e-6)
+    assert a is not None and a.U.shape[1] == 18
+    assert st.principal_coordinates(1.0000001e-6) is a  # the same rank: the same copy
+    assert st.principal_coordinates(float("inf")) is None  # not finite: no reduction
+    assert st.principal_coordinates(float("nan")) is None
+
+
+@pytest.mark.parametrize("solver", ["alternating", "varpro"])
+def test_a_coarse_reduction_never_returns_a_point_above_the_start(repeated_poses_flat, solver):
+    # the start's part in dropped directions may fit the data better than what one
+    # iteration on the reduced data reaches: the start is kept then
+    problem = repeated_poses_flat
+    x = solve(problem, "alternating", {"max_iter": 300, "principal_rtol": 0}).x
+    opts = {"max_iter": 1, "principal_rtol": 0.1}
+    if solver == "varpro":
+        opts.update(als_warmup_iter=0, sub_iter=0)
+    r = solve(problem, solver, opts, x0=x)
+    assert r.objective <= problem.evaluate(x)

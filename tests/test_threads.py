@@ -48,7 +48,7 @@ def test_blas_threads_sets_the_count_inside_a_limited_block_and_restores_it():
 
     import os
 
-    two = min(2, os.cpu_count() or 1)  # at most one per core
+    two = min(2, len(os.sched_getaffinity(0)))  # at most one per core it may run on
     with limited_threads(1):
         with blas_threads(2):
             assert all(n == two for n in _numpy_blas_threads())

@@ -200,6 +200,10 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     except Exception as exc:  # the flat left the chart: report, keep the start
         return Result.at(problem, x0, Status.ERROR, "alternating", message=str(exc),
                          iterations=it, seconds=seconds, options=opts, history=hist)
+    if pc is not None and problem.evaluate(x) > problem.evaluate(x0):
+        # the start's part in the dropped directions helped more than the sweeps did
+        x = x0
+        message += "; the start kept (no lower after the sweeps)"
     return Result.at(
         problem, x, status, "alternating",
         native_status=status.value,

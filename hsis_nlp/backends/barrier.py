@@ -66,6 +66,9 @@ MIN_STEP = 1e-14
 #: LAPACK threads of the Newton matrix's Cholesky factorisation from this order on (the
 #: rest of the stage runs BLAS on one thread; see TUNING.md)
 FACTOR_THREADS, FACTOR_THREADS_MIN_N = 2, 300
+#: most values of the per-facet copies of the working set's rows (_facet_rows) kept
+#: through a solve (8 bytes each); above, each iteration gathers them again
+FACET_ROWS_MAX = 8_000_000
 #: inertia correction (IPOPT's): first delta, growth while small / large, decrease, bounds
 DELTA_FIRST, DELTA_GROW_SMALL, DELTA_GROW, DELTA_SHRINK = 1e-4, 100.0, 8.0, 3.0
 DELTA_MIN, DELTA_MAX = 1e-20, 1e20
@@ -144,7 +147,8 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
             raise SolverError("barrier: lam_g0 holds NaN or Inf; pass finite multipliers or none")
     theta = _theta_from_x(x0, H)
     Z = np.column_stack([z, np.ones(N)])
-    facet_rows = _facet_rows(Z, mask)
+    # each facet's rows, kept through the solve unless that copy would be large
+    facet_rows = _facet_rows(Z, mask) if mask.sum() * H <= FACET_ROWS_MAX else None
     t0 = time.perf_counter()
 
     def weights(th):

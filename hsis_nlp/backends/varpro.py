@@ -457,9 +457,14 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
                       status=Status.ERROR, solver="varpro", native_status="error",
                       message=str(exc), iterations=it, evaluations=nfe, seconds=seconds,
                       options=opts, history=hist)
+    objective = problem.evaluate(x)
+    if pc is not None and objective > hist[0][1]:
+        # the start's part in the dropped directions helped more than the iterations did
+        x, objective = x0, hist[0][1]
+        message += "; the start kept (no lower after the iterations)"
     return Result(
         x=x,
-        objective=problem.evaluate(x),
+        objective=objective,
         constraint_violation=problem.constraint_violation(x),
         status=status,
         solver="varpro",
