@@ -476,6 +476,10 @@ def closest_flat_stage(values, options, log):
             if res.status is Status.SUCCESS else res.status.value)
     if res.optimality is not None:
         done += f" (optimality {res.optimality:.1e})"
+    pc = getattr(flat.structure, "last_principal", None)
+    if pc is not None and base in ("varpro", "alternating"):
+        done += (f", on {pc.U.shape[1]} of the poses' {pc.U.shape[0]} coordinates (principal "
+                 "directions; the others hold almost none of the energy)")
     log.say("closest flat", f"{done}, flat E_RMS "
             f"{fm['e_rms']:.4f} on all vertices (no rig on this flat does better)")
     log.keep_problem(lambda: flat)

@@ -67,12 +67,19 @@ class BilinearLSQ:
         basis = self._principal["basis"]
         r = principal_rank(basis[0], max_tail, self.n_handles)
         if r >= self.Y.shape[1]:
+            self._principal["last"] = None
             return None
         last = self._principal.get("last")
         if last is None or last.U.shape[1] != r:
             last = self._principal["last"] = principal_coordinates(
                 self.Y, max_tail, min_rank=self.n_handles, basis=basis)
         return last
+
+    @property
+    def last_principal(self):
+        """The last reduction :meth:`principal_coordinates` returned (None before one,
+        or when the last call found nothing to drop)."""
+        return self._principal.get("last")
 
     def to_W(self, x):
         """``[p, B]`` (12P, H) of a point ``x`` (n,) of the problem."""

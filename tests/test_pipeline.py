@@ -351,3 +351,20 @@ def test_a_run_that_would_not_fit_in_memory_is_warned_before_any_work(monkeypatc
     with pytest.raises(KeyboardInterrupt):
         skin(anim, handles=3)
     assert seen and any(w.startswith("memory: this run needs about") for w in seen[0])
+
+
+def test_the_flat_says_when_it_works_on_principal_coordinates():
+    # 4 of 10 noisy poses repeat: 12 of the 30 pose coordinates add no direction
+    a = make_animation(n_handles=5, n_poses=6, shape="creature", seed=2, noise=0.002)
+    poses = np.concatenate([a.poses, a.poses[:4]])
+    for solver in ("varpro", "alternating"):
+        lines = []
+        _, report = skin(a.rest, a.faces, poses, handles=5, refine=False, flat_solver=solver,
+                         progress=lambda s, m: lines.append(m))
+        said = [m for m in lines if "principal directions" in m]
+        assert len(said) == 1 and "on 18 of the poses' 30 coordinates" in said[0], lines
+        assert "18 of 30 principal coordinates" in report["stages"]["closest_flat"]["message"]
+    lines = []
+    skin(a.rest, a.faces, poses, handles=5, refine=False, progress=lambda s, m: lines.append(m),
+         flat_options={"principal_rtol": 0})
+    assert not any("principal" in m for m in lines)
