@@ -668,53 +668,24 @@ static void pad_block(double *L, const i64 *off, i64 n, i64 T, i64 nb, double *d
     }
 }
 
-/* one thread's work arrays of the two Schur solves: L (T VB), xs (n VB), dl, r, fl, vv
- * (VB each) in one allocation, and off (n + 1) the packed columns' offsets; NULL pointers
- * when an allocation failed (schur_work_ok) */
-typedef struct {
-    double *L, *xs, *dl, *r, *fl, *vv;
-    i64 *off;
-} SchurWork;
-
-static SchurWork schur_work_new(i64 n) {
-    const i64 T = n * (n + 1) / 2;
-    SchurWork w = {NULL, NULL, NULL, NULL, NULL, NULL, NULL};
-    w.L = malloc(sizeof(double) * (size_t)((T + n + 4) * VB));
-    w.off = malloc(sizeof(i64) * (size_t)(n + 1));
-    if (w.L) {
-        w.xs = w.L + T * VB;
-        w.dl = w.xs + n * VB;
-        w.r = w.dl + VB;
-        w.fl = w.r + VB;
-        w.vv = w.fl + VB;
-    }
-    if (w.off) {
-        w.off[0] = 0;
-        for (i64 j = 0; j < n; j++) w.off[j + 1] = w.off[j] + (n - j);
-    }
-    return w;
-}
-
-static int schur_work_ok(const SchurWork *w) { return w->L != NULL && w->off != NULL; }
-
-static void schur_work_free(SchurWork *w) {
-    free(w->L);
-    free(w->off);
-}
-
 int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, double *out) {
     const i64 T = n * (n + 1) / 2;
     if (n < 1) return 0; /* no matrices to eliminate (callers pass n >= 1) */
     int failed = 0;
 #pragma omp parallel reduction(| : failed)
     {
-        SchurWork w = schur_work_new(n);
-        if (!schur_work_ok(&w)) failed = 1;
-        double *L = w.L, *xs = w.xs, *dl = w.dl, *r = w.r, *fl = w.fl;
-        const i64 *off = w.off;
+        double *L = malloc(sizeof(double) * (size_t)((T + n + 3) * VB));
+        i64 *off = malloc(sizeof(i64) * (size_t)(n + 1));
+        if (!L || !off) failed = 1;
+        double *xs = L ? L + T * VB : NULL, *dl = xs ? xs + n * VB : NULL;
+        double *r = dl ? dl + VB : NULL, *fl = r ? r + VB : NULL;
+        if (off) {
+            off[0] = 0;
+            for (i64 j = 0; j < n; j++) off[j + 1] = off[j] + (n - j);
+        }
 #pragma omp for schedule(dynamic, 4)
         for (i64 i0 = 0; i0 < N; i0 += VB) {
-            if (!schur_work_ok(&w)) continue;
+            if (!L || !off) continue;
             const i64 nb = N - i0 < VB ? N - i0 : VB;
             for (i64 t = 0; t < T; t++)
                 for (i64 b = 0; b < nb; b++) L[t * VB + b] = Ap[t * N + i0 + b];
@@ -730,7 +701,8 @@ int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, doubl
             for (i64 t = 0; t < T; t++)
                 for (i64 b = 0; b < nb; b++) Ap[t * N + i0 + b] = L[t * VB + b];
         }
-        schur_work_free(&w);
+        free(L);
+        free(off);
     }
     return failed ? -1 : 0;
 }
@@ -748,13 +720,21 @@ int hsis_gram_schur_solve(const double *coef, const double *vvT, const double *l
     int failed = 0;
 #pragma omp parallel reduction(| : failed)
     {
-        SchurWork w = schur_work_new(n);
-        if (!schur_work_ok(&w)) failed = 1;
-        double *L = w.L, *xs = w.xs, *dl = w.dl, *r = w.r, *fl = w.fl, *vv = w.vv;
-        const i64 *off = w.off;
+        /* the work arrays as hsis_packed_schur_solve's, on purpose: one helper handing both
+         * kernels their arrays in a struct made this one 2.2x slower (TUNING.md) */
+        double *L = malloc(sizeof(double) * (size_t)((T + n + 4) * VB));
+        i64 *off = malloc(sizeof(i64) * (size_t)(n + 1));
+        if (!L || !off) failed = 1;
+        double *xs = L ? L + T * VB : NULL, *dl = xs ? xs + n * VB : NULL;
+        double *r = dl ? dl + VB : NULL, *fl = r ? r + VB : NULL;
+        double *vv = fl ? fl + VB : NULL;
+        if (off) {
+            off[0] = 0;
+            for (i64 j = 0; j < n; j++) off[j + 1] = off[j] + (n - j);
+        }
 #pragma omp for schedule(dynamic, 4)
         for (i64 i0 = 0; i0 < N; i0 += VB) {
-            if (!schur_work_ok(&w)) continue;
+            if (!L || !off) continue;
             const i64 nb = N - i0 < VB ? N - i0 : VB;
             double V[10][VB];
             for (int q = 0; q < 10; q++)
@@ -784,7 +764,8 @@ int hsis_gram_schur_solve(const double *coef, const double *vvT, const double *l
             for (i64 j = 0; j < n; j++)
                 for (i64 b = 0; b < nb; b++) out[(j + 1) * N + i0 + b] = xs[j * VB + b];
         }
-        schur_work_free(&w);
+        free(L);
+        free(off);
     }
     return failed ? -1 : 0;
 }
