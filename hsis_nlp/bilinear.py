@@ -159,10 +159,16 @@ def principal_coordinates(Y, max_tail, min_rank=1, basis=None):
     D = Y.shape[1]
     if D <= max(int(min_rank), 1) or not (np.isfinite(max_tail) and max_tail > 0):
         return None
-    lam, V = principal_basis(Y) if basis is None else basis
-    r = principal_rank(lam, max_tail, min_rank)
-    if r >= D:
-        return None
+    basis = principal_basis(Y) if basis is None else basis
+    r = principal_rank(basis[0], max_tail, min_rank)
+    return None if r >= D else principal_coordinates_of_rank(Y, basis, r)
+
+
+def principal_coordinates_of_rank(Y, basis, r):
+    """:class:`PrincipalCoordinates` of ``Y`` (N, 3P) on its ``r`` leading directions, from
+    its :func:`principal_basis`."""
+    lam, V = basis
+    D = lam.shape[0]
     U = np.ascontiguousarray(V[:, D - r:][:, ::-1])
     return PrincipalCoordinates(U, Y @ U, float(np.maximum(lam[:D - r], 0.0).sum()))
 

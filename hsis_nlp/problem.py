@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .bilinear import principal_basis, principal_coordinates, principal_rank
+from .bilinear import principal_basis, principal_coordinates_of_rank, principal_rank
 from .errors import ProblemError
 
 
@@ -71,8 +71,7 @@ class BilinearLSQ:
             return None
         last = self._principal.get("last")
         if last is None or last.U.shape[1] != r:
-            last = self._principal["last"] = principal_coordinates(
-                self.Y, max_tail, min_rank=self.n_handles, basis=basis)
+            last = self._principal["last"] = principal_coordinates_of_rank(self.Y, basis, r)
         return last
 
     @property

@@ -69,6 +69,10 @@ def limited_threads(n):
 
 
 _BLAS = None
+try:  # the cores this process may run on (blas_threads' cap)
+    _CORES = len(os.sched_getaffinity(0))
+except (AttributeError, OSError):  # pragma: no cover (not Linux)
+    _CORES = os.cpu_count() or 1
 
 
 def _blas_controllers():
@@ -94,11 +98,7 @@ def blas_threads(n):
     n : int
     """
     libs = _blas_controllers()
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # pragma: no cover (not Linux)
-        cores = os.cpu_count() or 1
-    n = max(1, min(int(n), cores))
+    n = max(1, min(int(n), _CORES))
     before = [c.get_num_threads() for c in libs]
     try:
         for c in libs:

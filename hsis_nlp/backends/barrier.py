@@ -29,6 +29,7 @@ MVES working-set round and hands a final round to IPOPT only when it stops
 short of ``tol``. ``Result.optimality`` is the KKT error of the point returned.
 """
 
+import contextlib
 import time
 
 import numpy as np
@@ -378,7 +379,8 @@ def _regularised_cholesky(K, delta, G=None):
             else:
                 Gm = G() if callable(G) else G
                 Gm = Gm + 1e-12 * max(float(np.abs(np.diag(Gm)).max()), 1e-300) * np.eye(n)
-        with blas_threads(FACTOR_THREADS if n >= FACTOR_THREADS_MIN_N else 1):
+        with (blas_threads(FACTOR_THREADS) if n >= FACTOR_THREADS_MIN_N
+              else contextlib.nullcontext()):
             L, info = dpotrf(K + d * Gm if d > 0 else K, lower=1, clean=1)
         if info == 0 and np.isfinite(np.diag(L)).all():
             return L, d
