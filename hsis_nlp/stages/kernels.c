@@ -668,6 +668,17 @@ static void pad_block(double *L, const i64 *off, i64 n, i64 T, i64 nb, double *d
     }
 }
 
+/* the packed columns' offsets of an n x n lower triangle: off (n + 1), malloc'd (NULL when
+ * that failed); each Schur kernel keeps its own malloc'd work array beside it (TUNING.md) */
+static i64 *packed_offsets(i64 n) {
+    i64 *off = malloc(sizeof(i64) * (size_t)(n + 1));
+    if (off) {
+        off[0] = 0;
+        for (i64 j = 0; j < n; j++) off[j + 1] = off[j] + (n - j);
+    }
+    return off;
+}
+
 int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, double *out) {
     const i64 T = n * (n + 1) / 2;
     if (n < 1) return 0; /* no matrices to eliminate (callers pass n >= 1) */
@@ -675,14 +686,10 @@ int hsis_packed_schur_solve(double *Ap, i64 N, i64 n, const double *delta, doubl
 #pragma omp parallel reduction(| : failed)
     {
         double *L = malloc(sizeof(double) * (size_t)((T + n + 3) * VB));
-        i64 *off = malloc(sizeof(i64) * (size_t)(n + 1));
+        i64 *off = packed_offsets(n);
         if (!L || !off) failed = 1;
         double *xs = L ? L + T * VB : NULL, *dl = xs ? xs + n * VB : NULL;
         double *r = dl ? dl + VB : NULL, *fl = r ? r + VB : NULL;
-        if (off) {
-            off[0] = 0;
-            for (i64 j = 0; j < n; j++) off[j + 1] = off[j] + (n - j);
-        }
 #pragma omp for schedule(dynamic, 4)
         for (i64 i0 = 0; i0 < N; i0 += VB) {
             if (!L || !off) continue;
@@ -720,18 +727,14 @@ int hsis_gram_schur_solve(const double *coef, const double *vvT, const double *l
     int failed = 0;
 #pragma omp parallel reduction(| : failed)
     {
-        /* the work arrays as hsis_packed_schur_solve's, on purpose: one helper handing both
+        /* its own malloc'd work array, as hsis_packed_schur_solve's: one helper handing both
          * kernels their arrays in a struct made this one 2.2x slower (TUNING.md) */
         double *L = malloc(sizeof(double) * (size_t)((T + n + 4) * VB));
-        i64 *off = malloc(sizeof(i64) * (size_t)(n + 1));
+        i64 *off = packed_offsets(n);
         if (!L || !off) failed = 1;
         double *xs = L ? L + T * VB : NULL, *dl = xs ? xs + n * VB : NULL;
         double *r = dl ? dl + VB : NULL, *fl = r ? r + VB : NULL;
         double *vv = fl ? fl + VB : NULL;
-        if (off) {
-            off[0] = 0;
-            for (i64 j = 0; j < n; j++) off[j + 1] = off[j] + (n - j);
-        }
 #pragma omp for schedule(dynamic, 4)
         for (i64 i0 = 0; i0 < N; i0 += VB) {
             if (!L || !off) continue;
