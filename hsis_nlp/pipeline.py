@@ -57,11 +57,15 @@ FLAT_DEFAULTS = {
     "alternating": {"max_iter": 10, "tol": 1e-6, "max_time": 60.0, "warmup_fraction": 0.25,
                     "warmup_iter": 250},
     "ipopt": {"hessian_approximation": "limited-memory", "max_iter": 300, "tol": 1e-8},
-    # L-BFGS after a short ALS start and up to 600 L-BFGS iterations on its subsample, then
-    # up to 120 on every vertex unless it converges first
-    # (tol on the optimality measure; see TUNING.md)
-    "varpro": {"max_time": 60.0, "max_iter": 120, "sub_iter": 600},
+    # L-BFGS after a short ALS start: up to 600 L-BFGS iterations on its subsample (a
+    # quarter of the vertices), 200 on half of them, then up to 120 on every vertex (30
+    # after those on half, VARPRO_MAX_ITER_AFTER_MID) unless it converges first (tol on
+    # the optimality measure; see TUNING.md)
+    "varpro": {"max_time": 60.0, "max_iter": 120, "sub_iter": 600, "mid_iter": 200},
 }
+#: varpro's iterations on every vertex after those on half of them (unless the user sets
+#: max_iter): a mesh too small for the subsamples gets FLAT_DEFAULTS' 120
+VARPRO_MAX_ITER_AFTER_MID = 30
 #: the closest flat's back-end of a dense rig: variable projection (a lower flat than ALS
 #: in the same time on every shared case, results/flat-benchmark.md); of a K-sparse or
 #: rigid rig the alternating back-end, whose shorter flat those rigs were tuned on
@@ -237,18 +241,28 @@ def skin_options(**given):
     return opts
 
 
-def flat_options(options):
+def flat_options(options, n_vertices=None, handles=None):
     """The closest flat's back-end options: :data:`FLAT_DEFAULTS` under the user's.
 
     A K-sparse rigid rig (``rigid`` with ``max_influences``) starts its
     alternation from the regions of a dense rig on a shorter flat
     (:data:`RIGID_FLAT_DEFAULTS`): those rigs had lower E_RMS, in less time,
-    than from the dense default's.
+    than from the dense default's. With ``n_vertices`` and ``handles``, varpro's default
+    ``max_iter`` is :data:`VARPRO_MAX_ITER_AFTER_MID` where its phase on half
+    the vertices runs (:func:`~hsis_nlp.backends.varpro.mid_size`).
     """
     base = options.flat_solver.partition(":")[0]
     shippable_rigid = options.rigid and options.max_influences is not None
     rigid = RIGID_FLAT_DEFAULTS.get(base, {}) if shippable_rigid else {}
-    return {**FLAT_DEFAULTS.get(base, {}), **rigid, **(options.flat_options or {})}
+    given = options.flat_options or {}
+    opts = {**FLAT_DEFAULTS.get(base, {}), **rigid, **given}
+    if base == "varpro" and n_vertices is not None and handles is not None \
+            and "max_iter" not in given:
+        from .backends.varpro import check_options as varpro_options, mid_size
+
+        if mid_size(int(n_vertices), int(handles), varpro_options(opts)):
+            opts["max_iter"] = VARPRO_MAX_ITER_AFTER_MID
+    return opts
 
 
 @dataclass
@@ -404,7 +418,7 @@ def closest_flat_stage(values, options, log):
     flat = closest_flat_problem(inp.rest_n, inp.poses_n, inp.H,
                                 initial_flat(values["per_vertex"], inp.H))
     base = options.flat_solver.partition(":")[0]
-    fopts = flat_options(options)
+    fopts = flat_options(options, inp.rest.shape[0], inp.H)
     if base == "alternating":
         # the sweeps of the default schedule (see backends/alternating): a warm-up on a
         # subsample of the vertices, whose E_RMS is the subsample's (said so), then full ones
@@ -425,13 +439,15 @@ def closest_flat_stage(values, options, log):
             log.count("closest flat", it, total, f"E_RMS ~ {inp.e_rms(E):.4f} {where}")
         res = solve(flat, options.flat_solver, fopts, callback=cb)
     elif base == "varpro":
-        from .backends.varpro import check_options as varpro_options, subsample_size
+        from .backends.varpro import check_options as varpro_options, mid_size, subsample_size
         vo = varpro_options(fopts)
         N = inp.rest.shape[0]
         n_sub = int(round(float(vo["als_warmup_fraction"]) * N))
         if subsample_size(N, inp.H, vo):
+            n_mid = mid_size(N, inp.H, vo)
             start = (f"{vo['als_warmup_iter']} ALS sweeps and up to {vo['sub_iter']} L-BFGS "
-                     f"iterations on {n_sub} of the {N} vertices")
+                     f"iterations on {n_sub} of the {N} vertices"
+                     + (f", up to {vo['mid_iter']} on {n_mid}" if n_mid else ""))
         elif 0 < n_sub < N and n_sub >= int(vo["warmup_min_vertices"]):
             start = f"{vo['als_warmup_iter']} ALS sweeps on {n_sub} of the {N} vertices"
         else:
@@ -963,7 +979,7 @@ def _report(inputs, opts, entries, log, ev, seconds):
     P, N, _ = inputs.poses.shape
     # solver internals under their stage
     if "closest_flat" in entries:
-        entries["closest_flat"]["solver_options"] = flat_options(opts)
+        entries["closest_flat"]["solver_options"] = flat_options(opts, N, inputs.H)
     if "mves" in entries:
         entries["mves"]["solver_options"] = {
             "ipopt": {**MVES_IPOPT, **(opts.mves_options or {})},

@@ -418,6 +418,27 @@ def test_varpro_subsample_phase_is_reported_and_kept_only_when_it_helps(creature
         solve(creature_flat, "varpro", {"sub_iter": -3})
 
 
+def test_varpro_mid_phase_runs_on_twice_the_subsample_and_reports_it(creature_flat):
+    from hsis_nlp.backends.varpro import check_options, mid_size
+
+    base = {"tol": 1e-10, "warmup_min_vertices": 500, "sub_iter": 60, "max_iter": 5}
+    one = solve(creature_flat, "varpro", base)
+    two = solve(creature_flat, "varpro", {**base, "mid_iter": 40})
+    assert "60 L-BFGS iterations on 666 of 2663 vertices" in one.message
+    assert "then" not in one.message.partition("L-BFGS")[2]
+    assert ("60 L-BFGS iterations on 666 of 2663 vertices, then 40 L-BFGS iterations on "
+            "1332 of 2663 vertices") in two.message
+    assert two.iterations == one.iterations == 5  # the full iterations alone are counted
+    # 40 iterations on half the vertices move the flat towards the whole problem's optimum
+    assert two.objective < one.objective
+    # twice the subsample would be all the vertices: no second phase
+    half = {**base, "mid_iter": 40, "als_warmup_fraction": 0.5}
+    assert mid_size(2663, 6, check_options(half)) == 0
+    assert "then" not in solve(creature_flat, "varpro", half).message.partition("L-BFGS")[2]
+    with pytest.raises(SolverError, match="mid_iter must be an integer >= 0"):
+        solve(creature_flat, "varpro", {"mid_iter": -1})
+
+
 def test_varpro_skips_a_subsample_too_small_for_its_als_matrix():
     # N = 92, H = 3: a tenth is 9 vertices, fewer than 4H (its S would be singular); with no
     # minimum set the phase must still not run (nor crash), and the record says what ran

@@ -89,6 +89,23 @@ def test_default_flat_of_an_exact_animation_converges_without_a_warning():
     assert pipeline.skin_options(flat_solver="ipopt").flat_solver == "ipopt"
 
 
+def test_varpro_default_iterations_on_all_vertices_follow_the_phases_that_ran():
+    opts = pipeline.skin_options(handles=20)
+    # a quarter of 7207 vertices is a subsample, half of them the second one: 30 after it
+    assert pipeline.flat_options(opts, 7207, 20)["max_iter"] == \
+        pipeline.VARPRO_MAX_ITER_AFTER_MID < pipeline.FLAT_DEFAULTS["varpro"]["max_iter"]
+    # a quarter of 2663 is below warmup_min_vertices: ALS on all, then the full budget
+    assert pipeline.flat_options(opts, 2663, 5)["max_iter"] == \
+        pipeline.FLAT_DEFAULTS["varpro"]["max_iter"]
+    # the user's max_iter, and the options without a mesh, are left as they are
+    mine = pipeline.skin_options(handles=20, flat_options={"max_iter": 77})
+    assert pipeline.flat_options(mine, 7207, 20)["max_iter"] == 77
+    assert pipeline.flat_options(opts)["max_iter"] == pipeline.FLAT_DEFAULTS["varpro"]["max_iter"]
+    no_mid = pipeline.skin_options(handles=20, flat_options={"mid_iter": 0})
+    assert pipeline.flat_options(no_mid, 7207, 20)["max_iter"] == \
+        pipeline.FLAT_DEFAULTS["varpro"]["max_iter"]
+
+
 def test_varpro_flat_reports_its_convergence(small):
     lines = []
     kw = dict(handles=3, refine=False)

@@ -50,7 +50,8 @@ back-end starts with ALS sweeps on a subsample of the vertices
 (``als_warmup_iter``, ``als_warmup_fraction``), which are cheap and cover
 the first, steep part, then (L-BFGS only) up to ``sub_iter`` L-BFGS
 iterations on the same subsample, each costing about that fraction of a
-full one, before the iterations on every vertex. Every phase works on the
+full one, and up to ``mid_iter`` on a subsample twice that size which
+holds it, before the iterations on every vertex. Every phase works on the
 data's principal coordinates when some directions of the poses hold
 almost none of the energy (``principal_rtol``,
 :func:`~hsis_nlp.bilinear.principal_coordinates`), and the result is
@@ -70,14 +71,15 @@ from ..result import Result, Status
 
 DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
             "memory": 1, "als_warmup_iter": 50, "als_warmup_fraction": 0.25,
-            "warmup_min_vertices": 1000, "seed": 0, "sub_iter": 400, "cg_max_iter": 50,
+            "warmup_min_vertices": 1000, "seed": 0, "sub_iter": 400, "mid_iter": 0,
+            "cg_max_iter": 50,
             "cg_tol": 0.1,
             "lambda_init": 1e-3, "principal_rtol": PRINCIPAL_RTOL}
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
 METHODS = ("lbfgs", "gauss-newton")
 _INT = ("max_iter", "memory", "als_warmup_iter", "warmup_min_vertices", "seed", "sub_iter",
-        "cg_max_iter")
+        "mid_iter", "cg_max_iter")
 _FLOAT = ("tol", "max_time", "als_warmup_fraction", "cg_tol", "lambda_init", "principal_rtol")
 #: relative ridge on each M_i^T M_i (as the closest-flat problem's)
 RIDGE = 1e-12
@@ -366,6 +368,9 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     (L-BFGS iterations on that subsample before the full ones, on a
     subsample of at least ``warmup_min_vertices`` and 4H vertices; 0 for
     none: with ``als_warmup_iter=0`` too the iterations start at ``x0``),
+    ``mid_iter`` (L-BFGS iterations after those on twice as many vertices,
+    the subsample among them, when that is fewer than all: see
+    :func:`mid_size`),
     ``cg_max_iter``, ``cg_tol``, ``lambda_init`` (Gauss-Newton),
     ``principal_rtol`` (every phase on the data's principal coordinates,
     :func:`~hsis_nlp.bilinear.principal_coordinates`, dropping directions
@@ -495,9 +500,22 @@ def subsample_size(N, H, opts):
     return n_sub
 
 
+def mid_size(N, H, opts):
+    """Vertices of the second subsample (twice :func:`subsample_size`), 0 when none runs.
+
+    0 without a first subsample, with ``mid_iter=0`` or when twice the
+    subsample is not fewer than the ``N`` vertices.
+    """
+    n_sub = subsample_size(N, H, opts)
+    if not n_sub or int(opts["mid_iter"]) <= 0 or 2 * n_sub >= N:
+        return 0
+    return 2 * n_sub
+
+
 def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
-    """L-BFGS on the ALS warm-up's vertex subsample from ``W``: the flat (12P, H), the
-    iterations done and a note for the message ("" when the phase did not run).
+    """L-BFGS on the ALS warm-up's vertex subsample from ``W``, then on one twice its size:
+    the flat (12P, H), the iterations done and a note for the message ("" when the phase
+    did not run).
 
     The same random subsample (``als_warmup_fraction``, ``seed``) as the ALS
     start, of :func:`subsample_size` vertices (skipped at 0); ``sub_iter``
@@ -505,26 +523,39 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
     the time runs out (``tail``: the energy principal coordinates leave
     out of all the vertices). Its iterations cost about the fraction of
     the full ones and cover the long, flat valley that the full iterations
-    would otherwise crawl along.
+    would otherwise crawl along. Then up to ``mid_iter`` iterations on the
+    first :func:`mid_size` vertices of the same random order (the
+    subsample among them): the subsample's own optimum is not the whole
+    problem's, and a larger sample moves towards it at half the cost of
+    the full iterations (TUNING.md).
     """
     N = vb.shape[0]
-    n_sub = subsample_size(N, W.shape[1], opts)
+    H = W.shape[1]
+    n_sub = subsample_size(N, H, opts)
     if not n_sub:
         return W, 0, ""
-    idx = np.sort(np.random.default_rng(int(opts["seed"])).permutation(N)[:n_sub])
-    vs, Ys = vb[idx], Y[idx]
-    cs = flat_constants(vs, Ys)
-    pt = _Point(orthonormal_flat(W), vs, Ys, cs, tail=tail * n_sub / N)
-    memory, it = [], 0
-    for it in range(1, int(opts["sub_iter"]) + 1):
-        if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
-            it -= 1
-            break
-        try:
-            pt, memory, _ = _lbfgs_step(pt, vs, Ys, cs, memory, int(opts["memory"]))
-        except _Stop:
-            break
-    return pt.W, it, f", {it} L-BFGS iterations on {n_sub} of {N} vertices"
+    order = np.random.default_rng(int(opts["seed"])).permutation(N)
+    done, notes = 0, []
+    for n, budget in ((n_sub, int(opts["sub_iter"])), (mid_size(N, H, opts),
+                                                       int(opts["mid_iter"]))):
+        if not n:
+            continue
+        idx = np.sort(order[:n])
+        vs, Ys = vb[idx], Y[idx]
+        cs = flat_constants(vs, Ys)
+        pt = _Point(orthonormal_flat(W), vs, Ys, cs, tail=tail * n / N)
+        memory, it = [], 0
+        for it in range(1, budget + 1):
+            if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
+                it -= 1
+                break
+            try:
+                pt, memory, _ = _lbfgs_step(pt, vs, Ys, cs, memory, int(opts["memory"]))
+            except _Stop:
+                break
+        W, done = pt.W, done + it
+        notes.append(f"{it} L-BFGS iterations on {n} of {N} vertices")
+    return W, done, ", " + ", then ".join(notes)
 
 
 def _lbfgs_step(pt, vb, Y, cst, memory, m):
