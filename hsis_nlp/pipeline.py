@@ -91,8 +91,10 @@ MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
 #: (much faster iterations on the same working sets). The final barrier solve may take 600
 #: iterations: cut earlier, IPOPT went on far longer from its unconverged point (TUNING.md)
 MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 15, "mu_init": 1e-2}
-MVES_BARRIER_WARM = {"mu_init": 1e-4}
-MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 600, "mu_init": 1e-5}
+#: a warm round's first mu is its start's complementarity (``mu_warm``: far fewer
+#: iterations in the final rounds and fewer in all, TUNING.md); mu_init without multipliers
+MVES_BARRIER_WARM = {"mu_init": 1e-4, "mu_warm": True}
+MVES_BARRIER_FINAL = {"tol": 1e-9, "max_iter": 600, "mu_init": 1e-5, "mu_warm": True}
 MVES_ROUNDS = ("barrier", "ipopt")
 #: a barrier point violating the constraints by at most this is a usable start for IPOPT
 #: (its iterates are strictly feasible: more means it failed)

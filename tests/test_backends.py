@@ -483,6 +483,25 @@ def test_barrier_and_ipopt_agree_and_warm_start_each_other():
                                        atol=1e-5)
 
 
+def test_barrier_warm_mu_is_the_complementarity_of_a_warm_start():
+    from hsis_nlp.backends import barrier
+    from hsis_nlp.stages.mves import mves_problem
+
+    # the rule: the mean of lam w over the positive multipliers, within the bounds
+    w = np.array([1.0, 2.0, 3.0, 0.5])
+    assert barrier._warm_mu(w, np.array([1e-6, 1e-6, 0.0, 0.0]), 1.0) == pytest.approx(1.5e-6)
+    assert barrier._warm_mu(w, np.zeros(4), 0.25) == 0.25
+    assert barrier._warm_mu(w, np.full(4, 1.0), 1.0) == barrier.WARM_MU_MAX
+    assert barrier._warm_mu(w, np.full(4, 1e-20), 1.0) == barrier.WARM_MU_MIN
+    # without multipliers the option changes nothing
+    prob = mves_problem(np.random.default_rng(3).standard_normal((300, 4)))
+    a = solve(prob, "barrier", {"tol": 1e-8})
+    b = solve(prob, "barrier", {"tol": 1e-8, "mu_warm": True})
+    assert a.ok and a.iterations == b.iterations and a.objective == b.objective
+    with pytest.raises(SolverError, match="mu_warm"):
+        solve(prob, "barrier", {"mu_warm": "sometimes"})
+
+
 def test_barrier_reports_a_start_outside_and_limits():
     from hsis_nlp.stages.mves import mves_problem
 

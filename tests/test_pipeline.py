@@ -208,6 +208,27 @@ def test_mves_round_keeps_the_barrier_point_of_a_time_limit(monkeypatch):
     assert r.ok
 
 
+def test_mves_warm_rounds_start_from_their_complementarity(monkeypatch):
+    from hsis_nlp import pipeline
+    from hsis_nlp.stages.mves import enclosing_simplex
+
+    # a Gaussian cloud's working-set rounds, with and without mu_warm: the same simplex in
+    # fewer barrier iterations (the warm rounds need not climb back to mu_init first)
+    z = np.random.default_rng(0).standard_normal((2000, 5))
+    runs = []
+    for warm in (False, True):
+        monkeypatch.setitem(pipeline.MVES_BARRIER_WARM, "mu_warm", warm)
+        monkeypatch.setitem(pipeline.MVES_BARRIER_FINAL, "mu_warm", warm)
+        solves = []
+        s = enclosing_simplex(z, lambda p, x0, loose, lam: pipeline._mves_round(
+            p, x0, loose, lam, "barrier", None, solves))
+        assert s.complete and solves[-1].ok
+        runs.append((sum(r.iterations for r in solves), -np.linalg.slogdet(s.A)[1]))
+    (cold, v_cold), (warm, v_warm) = runs
+    assert v_warm == pytest.approx(v_cold, abs=1e-6)
+    assert warm < cold, runs
+
+
 def test_deterministic(small):
     kw = dict(handles=3, flat_options={"max_iter": 20}, refine_max_iter=3)
     a, _ = skin(small, **kw)

@@ -43,7 +43,7 @@ from .options import check_options as _check_options
 
 #: every option and its default (see :func:`solve`)
 DEFAULTS = {"tol": 1e-8, "mu_init": 1e-2, "kappa": 10.0, "max_iter": 200,
-            "max_time": 600.0, "tau_min": 0.99}
+            "max_time": 600.0, "tau_min": 0.99, "mu_warm": False}
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
 
@@ -55,6 +55,10 @@ MULTIPLIER_CLIP = 1e10
 MU_FACTOR, MU_POWER = 0.2, 1.0
 #: the last mu is tol / max(MU_END_PAIRS, m): the objective is within ~ m mu of the KKT point
 MU_END_PAIRS = 10.0
+#: with ``mu_warm``, the first mu is the start's mean complementarity, within these bounds:
+#: a warm start from a point further along the central path than mu_init need not climb
+#: back (see TUNING.md)
+WARM_MU_MIN, WARM_MU_MAX = 1e-7, 1e-4
 #: Armijo constant of the backtracking search on the barrier function
 ARMIJO = 1e-4
 #: a step whose barrier function rises by at most ROUNDOFF |phi| passes the Armijo test: the
@@ -115,8 +119,11 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     objective's distance to the KKT point for ``m`` pairs),
     ``mu_init``, ``kappa`` (a barrier problem counts as solved when its
     error is below ``kappa mu``), ``max_iter``, ``max_time`` (seconds),
-    ``tau_min`` (least fraction to the boundary, in (0, 1)); values it
-    cannot work with raise SolverError. ``lam_g0`` (m,) warm-starts the
+    ``tau_min`` (least fraction to the boundary, in (0, 1)), ``mu_warm``
+    (with ``lam_g0``: the first mu is the start's mean complementarity
+    ``lam_ih w_ih`` over its pairs with a positive multiplier, clipped to
+    [:data:`WARM_MU_MIN`, :data:`WARM_MU_MAX`], instead of ``mu_init``);
+    values it cannot work with raise SolverError. ``lam_g0`` (m,) warm-starts the
     multipliers (CasADi's sign: ``-lam`` for the pairs, then the H equality
     multipliers, which are ignored). The Result's multipliers are in the
     same convention as IPOPT's, so either can warm-start the other.
@@ -177,6 +184,8 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         return -ld - mu * log_barrier(W), W, ld
 
     mu = mu0
+    if opts["mu_warm"] and lam_g0 is not None:
+        mu = _warm_mu(weights(theta)[mask], -lam_g0[: int(mask.sum())], mu0)
     phi, W, ld = barrier(theta, mu)
     if not np.isfinite(phi):
         return _result(problem, x0, Status.ERROR, "barrier: the start is not strictly inside "
@@ -263,6 +272,24 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         hist.append((time.perf_counter() - t0, -ld))
     return _result(problem, _x_from_theta(theta), status, message, it, t0, opts, hist,
                    _multipliers(theta, lam, mask, Z), _kkt_error(theta, lam, mask, Z))
+
+
+def _warm_mu(w, lam, default):
+    """The first mu of a warm start: the mean of ``lam w`` over the pairs with ``lam > 0``
+    and ``w > 0``, within [WARM_MU_MIN, WARM_MU_MAX] (``default`` when there are none).
+
+    Parameters
+    ----------
+    w : (m,) float array
+        The start's pair weights.
+    lam : (m,) float array
+        Their multipliers (the barrier's sign: >= 0).
+    """
+    c = lam * w
+    c = c[(lam > 0) & (w > 0) & np.isfinite(c)]
+    if not c.size:
+        return default
+    return float(np.clip(c.mean(), WARM_MU_MIN, WARM_MU_MAX))
 
 
 def _newton_matrix(S, Ai):
