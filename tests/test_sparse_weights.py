@@ -345,8 +345,11 @@ def test_non_finite_normal_equations_leave_valid_supports_and_the_heap_intact():
     import subprocess
     import sys
 
+    from pathlib import Path
+
+    # from the repository root: an earlier test may have left another working directory
     out = subprocess.run([sys.executable, "-c", _NON_FINITE_PROBE], capture_output=True,
-                         text=True, timeout=300)
+                         text=True, timeout=300, cwd=Path(__file__).resolve().parent.parent)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
 
 
