@@ -415,31 +415,3 @@ def test_mves_numeric_objective_and_constraints_match_casadis_and_g_is_built_onl
         assert "_g_builder" not in prob.__dict__ and prob.m == m == prob.g.numel()
     # a singular simplex: the numeric objective is +inf, as the CasADi callback's
     assert mves_problem(z).evaluate(np.zeros(25)) == np.inf
-
-
-def test_growing_rounds_add_a_share_of_each_facets_outside_points(monkeypatch):
-    from hsis_nlp import pipeline
-    from hsis_nlp.stages import mves
-
-    # a cloud in 11 dimensions: thousands of points fall outside the first simplices, more
-    # than the PER_ROUND cap per facet lets in; a quarter of each facet's come in instead
-    z = np.random.default_rng(0).standard_normal((4000, 11))
-    H = 12
-    cap = H * max(mves.PER_FACET_MIN, mves.PER_ROUND // H)
-    default = mves.PER_FACET_FRACTION
-    assert 0 < default < 1
-
-    def run(fraction, **kw):
-        monkeypatch.setattr(mves, "PER_FACET_FRACTION", fraction)
-        sizes = []
-
-        def solve_round(p, x0, loose, lam):
-            sizes.append(p.structure.z.shape[0])
-            return pipeline._mves_round(p, x0, loose, lam, "barrier", None, [])
-        return enclosing_simplex(z, solve_round, **kw), sizes
-
-    capped, sizes_capped = run(0.0, max_rounds=3)
-    assert all(b - a <= cap for a, b in zip(sizes_capped, sizes_capped[1:]))
-    share, sizes = run(default)
-    assert sizes[1] - sizes[0] > cap, sizes[:3]
-    assert share.complete and barycentric(share.A, share.b, z).min() >= -1e-9

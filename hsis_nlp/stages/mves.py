@@ -220,11 +220,8 @@ ENCLOSURE_TOL = 1e-9
 #: the first working set: the extreme points along max(EXTREME_PER_DIM k, EXTREME_MIN)
 #: directions (besides the axes and the diagonal), and RANDOM_PER_HANDLE H random points
 EXTREME_PER_DIM, EXTREME_MIN, RANDOM_PER_HANDLE = 4, 32, 4
-#: points added per facet and round: max(PER_FACET_MIN, PER_ROUND // H) (TUNING.md), or
-#: PER_FACET_FRACTION of the points outside that facet when more (fewer rounds where
-#: many points are out, TUNING.md)
+#: points added per facet and round: max(PER_FACET_MIN, PER_ROUND // H) (TUNING.md)
 PER_FACET_MIN, PER_ROUND = 5, 100
-PER_FACET_FRACTION = 0.25
 #: a point added brings the pairs of the facets with w_ih < NEAR / H
 NEAR = 0.5
 #: least outward move of a facet whose pairs hold with w_ih = 0 exactly (_facets_pushed)
@@ -561,9 +558,7 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
         the simplex is enlarged to enclose them (see ``complete``).
     add_per_facet : int, optional
         Most violating points added per facet and round (default
-        ``max(PER_FACET_MIN, PER_ROUND // (k + 1))``), or
-        :data:`PER_FACET_FRACTION` of the points outside that facet when
-        that is more.
+        ``max(PER_FACET_MIN, PER_ROUND // (k + 1))``).
     near : float
         A point added brings the pairs of every facet with ``w_ih < near / H``
         (and every facet it violates).
@@ -653,8 +648,7 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
         for h in range(H):
             cand = np.flatnonzero(out[:, h])
             if cand.size:
-                n_pick = max(per_facet, int(np.ceil(PER_FACET_FRACTION * cand.size)))
-                pick = cand[np.argsort(w[cand, h])[:n_pick]]
+                pick = cand[np.argsort(w[cand, h])[:per_facet]]
                 if whole_points:
                     pairs[pick] = True
                 else:
