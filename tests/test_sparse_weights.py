@@ -347,7 +347,8 @@ def test_non_finite_normal_equations_leave_valid_supports_and_the_heap_intact():
 
     from pathlib import Path
 
-    # from the repository root: an earlier test may have left another working directory
+    # from the repository root, so that the child imports this tree whether or not it is
+    # installed (a full local run without the package installed failed to import it)
     out = subprocess.run([sys.executable, "-c", _NON_FINITE_PROBE], capture_output=True,
                          text=True, timeout=300, cwd=Path(__file__).resolve().parent.parent)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
