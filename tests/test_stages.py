@@ -415,3 +415,32 @@ def test_mves_numeric_objective_and_constraints_match_casadis_and_g_is_built_onl
         assert "_g_builder" not in prob.__dict__ and prob.m == m == prob.g.numel()
     # a singular simplex: the numeric objective is +inf, as the CasADi callback's
     assert mves_problem(z).evaluate(np.zeros(25)) == np.inf
+
+
+def test_mves_grows_again_after_a_strict_round_that_leaves_points_outside():
+    # the first strict round is spoilt (its simplex shrunk about the centroid, so points
+    # fall outside): the rounds after it must be loose again, then end with a strict one
+    from dataclasses import replace
+
+    from hsis_nlp.stages.mves import _homogeneous
+
+    rng = np.random.default_rng(7)
+    k = 3
+    z = rng.dirichlet(np.full(k + 1, 0.7), 800) @ rng.standard_normal((k + 1, k))
+    flags, spoilt = [], []
+
+    def solve_(prob, x0, loose, lam_g0=None):
+        flags.append(loose)
+        r = _ipopt(prob, x0)
+        if not loose and not spoilt:
+            spoilt.append(len(flags))
+            A, b = prob.structure.simplex(r.x)
+            s = 1.05
+            r = replace(r, x=_homogeneous(s * A, s * b + (1 - s) / (k + 1)).ravel(order="F"))
+        return r
+
+    res = enclosing_simplex(z, solve_)
+    assert spoilt and len(flags) > spoilt[0]
+    assert flags[spoilt[0]] is True  # the round after the spoilt strict one grows again
+    assert flags[-1] is False and res.complete
+    assert res.weights.min() > -1e-7

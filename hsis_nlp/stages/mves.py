@@ -529,7 +529,9 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     its other constraints are far from active and stay out of the KKT
     system. A point that later leaves through another facet gets that pair
     then. The rounds stop when no point is outside; the result encloses
-    every point to ``tol`` whatever the working set. Each round starts from
+    every point to ``tol`` whatever the working set. The rounds are loose
+    until no point is outside, then strict; a strict round that leaves points
+    outside is followed by loose ones again. Each round starts from
     the last simplex with the facets that new pairs violate moved out until
     they hold strictly (:func:`_facets_pushed`: an interior start that keeps
     the other facets where the last solve left them).
@@ -544,7 +546,8 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     solve : callable
         ``solve(problem, x0, loose, lam_g0) -> Result`` (a back-end, e.g.
         IPOPT); ``loose`` is True while the working set grows (a looser
-        tolerance is enough there) and False for the final solve;
+        tolerance is enough there) and False for a strict solve, one that
+        may be the last;
         ``lam_g0`` is None in the first round, then the previous round's
         constraint multipliers (zero for new pairs) for a warm start.
     outlier_fraction : float
@@ -644,6 +647,9 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
         if max_time is not None and time.perf_counter() - t0 > max_time:
             message = f"time limit {max_time:g} s"
             break
+        # a strict round that left points outside: what it gained on the old working set
+        # is lost once they join, so grow again with loose rounds (TUNING.md)
+        loose = True
         # the points farthest outside each facet, so that all facets move at once
         for h in range(H):
             cand = np.flatnonzero(out[:, h])
