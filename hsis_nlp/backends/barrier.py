@@ -158,6 +158,12 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
     # each facet's rows, kept through the solve unless that copy would be large
     facet_rows = _facet_rows(Z, mask) if mask.sum() * H <= FACET_ROWS_MAX else None
     t0 = time.perf_counter()
+    pair_idx = np.flatnonzero(mask)  # the pairs' flat indices, in the order of W[mask]
+
+    def at_pairs(v):
+        # v[mask] of an (N, H) array: the same values in the same order, by flat indices,
+        # which is many times faster than a boolean mask on these shapes (TUNING.md)
+        return np.take(v, pair_idx)
 
     def weights(th):
         U = Z @ th.T
@@ -167,21 +173,21 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         # J^T v for pair values v (N, H), zero off the mask: (k, H)
         return (v[:, :k] - v[:, k:]).T @ Z
 
-    def log_barrier(W):
-        wm = W[mask]
+    def log_barrier(W, wm=None):
+        wm = at_pairs(W) if wm is None else wm
         return float(np.log(wm).sum()) if wm.size else 0.0
 
     def barrier(th, mu):
         # (barrier function, weights, log|det A|): the last two are kept for the next
         # iteration, which then only re-weighs the barrier term for its mu
         W = weights(th)
-        wm = W[mask]
+        wm = at_pairs(W)
         if wm.size and wm.min() <= 0:
             return np.inf, W, -np.inf
         sign, ld = np.linalg.slogdet(th[:, :k])
         if sign == 0 or not np.isfinite(ld):
             return np.inf, W, -np.inf
-        return -ld - mu * log_barrier(W), W, ld
+        return -ld - mu * log_barrier(W, wm), W, ld
 
     mu = mu0
     if opts["mu_warm"] and lam_g0 is not None:
@@ -210,7 +216,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         rd = float(np.abs(gf - jt(lam)).max())
 
         def error(m):
-            return max(rd, float(np.abs((lam * W)[mask] - m).max()) if mask.any() else 0.0)
+            return max(rd, float(np.abs(at_pairs(lam * W) - m).max()) if pair_idx.size else 0.0)
 
         E = error(mu)
         while E <= kappa * mu and mu > mu_end:
@@ -247,8 +253,8 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         dW = np.column_stack([dU, -dU.sum(axis=1)])
         dlam = np.where(mask, mu / Wsafe - lam - sig * dW, 0.0)
         tau = max(tau_min, 1.0 - mu)
-        a_p = _max_step(W[mask], dW[mask], tau)
-        a_d = _max_step(lam[mask], dlam[mask], tau)
+        a_p = _max_step(at_pairs(W), at_pairs(dW), tau)
+        a_d = _max_step(at_pairs(lam), at_pairs(dlam), tau)
         slope = float((gphi * d).sum())
         a = a_p
         while True:
