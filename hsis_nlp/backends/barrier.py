@@ -387,7 +387,8 @@ def _regularised_cholesky(K, delta, G=None):
     delta : float
         The last iteration's ``delta``.
     G : (n, n) float array, or callable returning one, optional
-        A callable is called only when ``K`` itself is not positive definite.
+        A callable is called only when ``K`` itself is not positive definite, and must
+        return a new array (its diagonal is changed in place).
 
     Returns
     -------
@@ -410,8 +411,10 @@ def _regularised_cholesky(K, delta, G=None):
             if identity:
                 Gm = np.eye(n)
             else:
-                Gm = G() if callable(G) else G
-                Gm = Gm + 1e-12 * max(float(np.abs(np.diag(Gm)).max()), 1e-300) * np.eye(n)
+                # a fresh copy (a callable's own), its diagonal shifted in place: the same
+                # values as adding a scaled identity, without the (n, n) temporaries
+                Gm = G() if callable(G) else np.array(G, dtype=float)
+                Gm.flat[:: n + 1] += 1e-12 * max(float(np.abs(np.diag(Gm)).max()), 1e-300)
         with (blas_threads(FACTOR_THREADS) if n >= FACTOR_THREADS_MIN_N
               else contextlib.nullcontext()):
             L, info = dpotrf(K + d * Gm if d > 0 else K, lower=1, clean=1)
