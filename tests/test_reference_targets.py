@@ -3,10 +3,9 @@
 Every case of ``reference/references.json`` with a published value is a
 test: ``skin`` with its default options must reach E_RMS <= 0.6 x the
 published HSIS value, or 0.6 x Le & Deng's SSD affine value where no HSIS
-value is published (lion-poses). Left out for CI's time (the whole suite
-must stay under 15 minutes): horse-gallop H=30 (about 200 s alone, most of it
-the MVES up to its time limit, and about 1 GB of memory); its figure is in
-results/benchmark.md.
+value is published (lion-poses). horse-gallop H=30, once left out for CI's
+time (200 s, most of it a simplex stage that ran to its time limit), is in
+since its simplex stage reaches its minimum in about 20 s (results/benchmark.md).
 """
 
 import json
@@ -16,9 +15,10 @@ import pytest
 from hsis_nlp import load_animation, skin
 from hsis_nlp.data import dataset_paths
 
-#: (dataset, H) of the published cases run here; horse-gallop 30 left out (see above)
+#: (dataset, H) of every published case
 CASES = [("cat-poses", 10), ("cat-poses", 15), ("cat-poses", 20), ("cat-poses", 25),
-         ("horse-gallop", 10), ("horse-gallop", 20), ("lion-poses", 10), ("lion-poses", 21)]
+         ("horse-gallop", 10), ("horse-gallop", 20), ("horse-gallop", 30),
+         ("lion-poses", 10), ("lion-poses", 21)]
 #: the fraction of the published value each case must reach
 FRACTION = 0.6
 
@@ -36,7 +36,7 @@ def _published(data, dataset, handles):
 def test_every_published_case_is_covered(shared_data):
     refs = json.loads((shared_data / "reference" / "references.json").read_text())
     published = {(c["dataset"], c["handles"]) for c in refs["cases"]}
-    assert published - set(CASES) == {("horse-gallop", 30)}
+    assert published == set(CASES)
 
 
 @pytest.mark.slow
