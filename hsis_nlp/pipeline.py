@@ -86,8 +86,9 @@ MVES_WARM = {"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
              "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
              "mu_init": 1e-4, "mu_strategy": "monotone"}
 #: with ``mves_rounds="barrier"`` (default) the growing rounds are solved by the structured
-#: barrier back-end (loosely, like MVES_LOOSE) and each final round by it to ``tol``; IPOPT,
-#: warm-started there, finishes a final round only when the barrier stops short of ``tol``
+#: barrier back-end (loosely, like MVES_LOOSE) and each strict round (the final one, or one
+#: that leaves points outside and is followed by growing ones) by it to ``tol``; IPOPT,
+#: warm-started there, finishes a strict round only when the barrier stops short of ``tol``
 #: (much faster iterations on the same working sets). The final barrier solve may take 600
 #: iterations: cut earlier, IPOPT went on far longer from its unconverged point (TUNING.md)
 MVES_BARRIER_LOOSE = {"tol": 1e-5, "max_iter": 15, "mu_init": 1e-2}
@@ -524,7 +525,7 @@ def mves_stage(values, options, log):
         log.warn("mves", f"mves: {simplex.message}")
     last = simplex.results[-1]
     # the last solve is the strict final one only when every point was enclosed; after the
-    # time limit it is a capped growing round, and the time-limit warning says it all
+    # time limit it may be a capped growing round, and the time-limit warning says it all
     if simplex.complete and not last.ok:
         log.warn("mves", f"mves: {last.solver} stopped with status {last.status.value} "
                  f"({last.message})")
@@ -1031,7 +1032,7 @@ def _mves_round(prob, x0, loose, lam_g0, rounds, user_options, log, deadline=Non
     """One MVES working-set solve (the ``solve`` of :func:`enclosing_simplex`).
 
     With ``rounds="barrier"``: the barrier back-end solves the round (loosely
-    while the set grows); a final round it solves to its KKT tolerance is
+    while the set grows); a strict round it solves to its KKT tolerance is
     returned as it is, one it stops short of (its iteration or time limit:
     its iterates are strictly feasible) goes on to IPOPT from the barrier's
     point and multipliers, and IPOPT's result is returned; if the barrier

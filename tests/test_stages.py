@@ -444,3 +444,27 @@ def test_mves_grows_again_after_a_strict_round_that_leaves_points_outside():
     assert flags[spoilt[0]] is True  # the round after the spoilt strict one grows again
     assert flags[-1] is False and res.complete
     assert res.weights.min() > -1e-7
+
+
+def test_mves_round_limit_after_a_growing_round_with_no_point_outside_says_so():
+    # the last allowed round grows the set and leaves no point outside: the strict round
+    # never runs, and the message must not claim points were outside
+    rng = np.random.default_rng(7)
+    k = 3
+    z = rng.dirichlet(np.full(k + 1, 0.7), 800) @ rng.standard_normal((k + 1, k))
+    seen = 0
+    for m in range(1, 8):
+        flags = []
+
+        def solve_(prob, x0, loose, lam_g0=None):
+            flags.append(loose)
+            return _ipopt(prob, x0)
+
+        res = enclosing_simplex(z, solve_, max_rounds=m)
+        assert res.weights.min() > -1e-7
+        if not res.complete and len(flags) == m and flags[-1]:
+            assert "with 0 points outside" not in res.message
+            if "points outside" not in res.message:
+                seen += 1
+                assert "every point inside" in res.message and "did not run" in res.message
+    assert seen >= 1

@@ -419,10 +419,11 @@ class SimplexResult:
     excluded : (e,) int array
         Points discarded as outliers (robust variant).
     complete : bool
-        False when the rounds stopped (``max_rounds`` or ``max_time``) with
-        points still outside: the last simplex was then enlarged about its
-        centroid until it encloses every point, which keeps the weights exact
-        barycentric coordinates but is not the minimum volume.
+        False when the rounds stopped (``max_rounds`` or ``max_time``) before a
+        strict round left every point inside: the last simplex was then
+        enlarged about its centroid until it encloses every point, which keeps
+        the weights exact barycentric coordinates but is not the minimum volume
+        (``message`` says whether points were outside).
     message : str
     """
 
@@ -608,7 +609,7 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     loose = True  # grow the working set with loose solves, finish with a strict one
     lam = np.zeros((zk.shape[0], H))  # multipliers of the last solve, per pair (warm start)
     lam_eq = None
-    complete, message = False, f"{max_rounds} rounds"
+    complete, message, n_out = False, f"{max_rounds} rounds", N
     for rnd in range(max_rounds):
         ws = np.flatnonzero(pairs.any(axis=1))
         sub = pairs[ws]
@@ -663,8 +664,12 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     if not complete:
         A, b = _strictly_enclosing(A, b, zk, np.ones((zk.shape[0], H), bool),
                                   margin=FINAL_MARGIN)
-        message += (f" with {n_out} points outside: the simplex was enlarged to enclose "
-                    "them (not the minimum volume)")
+        if n_out:
+            message += (f" with {n_out} points outside: the simplex was enlarged to enclose "
+                        "them (not the minimum volume)")
+        else:  # the last round grew the set and left no point outside: no strict one ran
+            message += (" with every point inside after a growing round, but the strict "
+                        "round did not run (not the minimum volume to tol)")
         if progress:
             progress(f"MVES stopped: {message}")
     # undo the conditioning
