@@ -191,7 +191,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
 
     mu = mu0
     if opts["mu_warm"] and lam_g0 is not None:
-        mu = _warm_mu(weights(theta)[mask], -lam_g0[: int(mask.sum())], mu0)
+        mu = _warm_mu(at_pairs(weights(theta)), -lam_g0[: pair_idx.size], mu0)
     phi, W, ld = barrier(theta, mu)
     if not np.isfinite(phi):
         return _result(problem, x0, Status.ERROR, "barrier: the start is not strictly inside "
