@@ -394,6 +394,22 @@ def last_fit(values):
     return fits[-1]
 
 
+#: iterations over which a flat stopped by its budget reports how fast E was still falling
+RECENT_ITERATIONS = 10
+#: the same for the alternating back-end's full sweeps (its default schedule has 10)
+ALS_RECENT_SWEEPS = 5
+
+
+def recent_decrease(history, n=RECENT_ITERATIONS):
+    """Relative decrease of the objective per iteration over the last ``n`` iterations of a
+    solver's ``history`` of ``(seconds, objective)``, ``(f_{-n-1} - f_{-1}) / f_{-n-1} / n``,
+    and that ``n`` (fewer when the history is shorter); None with fewer than two entries."""
+    h = [f for _, f in history[-(n + 1):]]
+    if len(h) < 2:
+        return None
+    return (h[0] - h[-1]) / max(abs(h[0]), 1e-300) / (len(h) - 1), len(h) - 1
+
+
 # ---------------------------------------------------------------------------
 # the stages: (values, options, log) -> (value, report entry)
 
@@ -465,18 +481,28 @@ def closest_flat_stage(values, options, log):
     else:
         log.say("closest flat", f"{options.flat_solver} on {flat.n} variables ...")
         res = solve(flat, options.flat_solver, fopts)
+    # a budget's stop: how fast E was still falling, so that the user can judge more
+    # iterations (the optimality of single iterations jumps about: TUNING.md)
+    rate = None
+    if res.status is Status.ITERATION_LIMIT and base == "varpro":
+        rate = recent_decrease(res.history)
+    elif res.status is Status.ITERATION_LIMIT and base == "alternating":
+        # the warm-up's sweeps hold the subsample's E: only full sweeps are compared
+        rate = recent_decrease(res.history, min(ALS_RECENT_SWEEPS, n_full))
+    falling = ""
+    if rate is not None:
+        rate, n_rate = rate
+        per = "iteration" if base == "varpro" else "sweep"
+        falling = f"; E was still falling by {rate:.1e} per {per} over the last {n_rate}"
     if base == "varpro" and res.status is Status.ITERATION_LIMIT:
         # the iteration budget of the default: said with how far from stationary it stopped
         log.say("closest flat", f"{res.iterations} iterations (the budget; "
                 f"--flat-option max_iter=N for more), optimality {res.optimality:.1e} "
-                f"(converged below {vo['tol']:g})")
+                f"(converged below {vo['tol']:g}){falling}")
     elif base == "alternating" and res.status is Status.ITERATION_LIMIT:
-        # the sweep budget is the designed stop of ALS (it has no optimality test):
-        # say how fast E was still falling, so that the user can judge more sweeps
-        h = [e for _, e in res.history[-6:]]
-        rate = (h[0] - h[-1]) / max(h[0], 1e-300) / max(len(h) - 1, 1) if len(h) > 1 else 0.0
-        log.say("closest flat", f"{res.iterations} sweeps (the schedule); E was still falling "
-                f"by {rate:.1e} per sweep (--flat-option max_iter=N for more)")
+        # the sweep budget is the designed stop of ALS (it has no optimality test)
+        log.say("closest flat", f"{res.iterations} sweeps (the schedule){falling} "
+                f"(--flat-option max_iter=N for more)")
     elif not res.ok:
         log.warn("closest flat", f"closest flat: {res.solver} stopped with status "
                  f"{res.status.value} ({res.message}); continuing from its best point")
@@ -487,6 +513,8 @@ def closest_flat_stage(values, options, log):
     fm = flat.stage_metrics(x_flat)
     entry = {"initial_objective": flat.evaluate(flat.x0), **res.summary(), "e_rms": fm["e_rms"]}
     entry.pop("seconds", None)  # the solver's; the stage's is added by the runner
+    if rate is not None:
+        entry["recent_decrease"] = rate
     done = (f"all {total} sweeps of the schedule" if base == "alternating"
             and res.status is Status.ITERATION_LIMIT else
             (f"converged in {res.iterations} iterations" if res.iterations

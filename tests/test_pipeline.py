@@ -121,6 +121,37 @@ def test_varpro_flat_reports_its_convergence(small):
     assert "optimality" not in als["stages"]["closest_flat"]
 
 
+def test_recent_decrease_is_the_relative_fall_per_iteration_over_the_last_ones():
+    hist = [(0.0, 100.0), (1.0, 10.0), (2.0, 9.0), (3.0, 8.1)]
+    # over the last two iterations: (10 - 8.1) / 10 / 2
+    assert pipeline.recent_decrease(hist, 2) == (pytest.approx(0.095), 2)
+    # a window longer than the history uses all of it
+    assert pipeline.recent_decrease(hist, 10) == (pytest.approx((100 - 8.1) / 100 / 3), 3)
+    assert pipeline.recent_decrease(hist[:1], 5) is None
+    assert pipeline.recent_decrease(hist, 0) is None
+
+
+def test_a_flat_stopped_by_its_budget_says_how_fast_e_was_still_falling(small):
+    noise = make_animation(n_handles=4, n_poses=5, shape="tube", resolution=10, seed=3,
+                           noise=1e-3)
+    for solver, per in (("varpro", "iteration"), ("alternating", "sweep")):
+        lines = []
+        _, report = skin(noise, handles=4, refine=False, flat_solver=solver,
+                         flat_options={"max_iter": 4, "tol": 0.0},
+                         progress=lambda s, m: lines.append(m))
+        flat = report["stages"]["closest_flat"]
+        assert flat["status"] == "iteration_limit", flat["message"]
+        rate = flat["recent_decrease"]
+        assert 0 < rate < 1
+        said = [m for m in lines if "still falling" in m]
+        assert said and re.search(f"by {rate:.1e} per {per} over the last [1-9]", said[0]), lines
+    # a flat that converged has nothing to say about it
+    _, done = skin(small, handles=3, refine=False, flat_solver="varpro",
+                   flat_options={"tol": 1e-10})
+    assert done["stages"]["closest_flat"]["status"] == "success"
+    assert "recent_decrease" not in done["stages"]["closest_flat"]
+
+
 def test_mves_time_limit_is_a_warning_and_the_rig_stays_exact_on_the_flat():
     anim = make_animation(n_handles=6, n_poses=6, shape="creature", resolution=14, seed=4,
                           noise=1e-3)
