@@ -673,6 +673,42 @@ def test_barrier_regulariser_is_bounded_by_the_simplex_metric():
     assert L2 is not None and d2 > 0
 
 
+def test_barrier_metric_by_its_entries_factors_exactly_as_the_dense_metric():
+    from hsis_nlp.backends.barrier import (_metric_entries, _metric_pattern,
+                                           _newton_matrix, _regularised_cholesky)
+
+    rng = np.random.default_rng(11)
+    k = 5
+    H = k + 1
+    n = k * H
+    theta = rng.standard_normal((k, H)) + 2 * np.eye(k, H)
+    Ai = np.linalg.inv(theta[:, :k])
+    # the dense metric ||A^{-1} dA||^2: AiTAi[h, g] at ((h, c), (g, c)), c < k
+    G4 = np.zeros((k, H, k, H))
+    ar = np.arange(k)
+    G4[:, ar, :, ar] = (Ai.T @ Ai)[None]
+    G = G4.reshape(n, n)
+    rows, cols, vals = _metric_entries(Ai, _metric_pattern(k, H))
+    assert len(set(zip(rows.tolist(), cols.tolist()))) == rows.size  # no entry twice
+    assert set(rows[rows == cols].tolist()) == set(range(n))  # every diagonal entry
+    dense = np.zeros((n, n))
+    dense[rows, cols] = vals
+    np.testing.assert_array_equal(dense, G)
+    # an indefinite Newton matrix (tiny pair Grams), stored column-major as the barrier's
+    S = 1e-6 * np.stack([np.eye(H)] * H)
+    K = _newton_matrix(S, Ai)
+    assert K.flags.f_contiguous and np.linalg.eigvalsh(K).min() < 0
+    L1, d1 = _regularised_cholesky(K, 0.0, G)
+    L2, d2 = _regularised_cholesky(K, 0.0, lambda: (rows, cols, vals))
+    L3, d3 = _regularised_cholesky(np.ascontiguousarray(K), 0.0, G)
+    assert d1 == d2 == d3 > 0
+    np.testing.assert_array_equal(L1, L2)  # the same factor, bit for bit
+    np.testing.assert_array_equal(L1, L3)
+    # the metric's diagonal shift is the documented one
+    Gs = G + 1e-12 * np.abs(np.diag(G)).max() * np.eye(n)
+    np.testing.assert_allclose(L1 @ L1.T, K + d1 * Gs, rtol=0, atol=1e-12)
+
+
 def test_barrier_newton_matrix_is_the_pairs_gauss_newton_part_plus_the_logdet_hessian():
     from hsis_nlp.backends.barrier import _newton_matrix, _pair_grams
 

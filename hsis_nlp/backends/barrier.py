@@ -206,6 +206,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         lam = np.where(mask, mu / Wsafe, 0.0)
     # the objective is within sum(lam w) ~ m mu of the barrier problem's: end at m mu <= tol
     mu_end = tol / max(MU_END_PAIRS, float(mask.sum()))
+    pattern = _metric_pattern(k, H)
     delta = 0.0
     hist = []
     status, message, it = Status.ITERATION_LIMIT, "iteration limit", 0
@@ -235,14 +236,10 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         sig = np.where(mask, lam / Wsafe, 0.0)
         S = _pair_grams(sig, Z, mask, facet_rows)
         K = _newton_matrix(S, Ai)
-        ar = np.arange(k)
 
         def metric(Ai=Ai):
-            # the regulariser: the metric ||A^{-1} dA||^2 (AiTAi[h, g] at ((h, c), (g, c))),
-            # built only when K itself is not positive definite
-            G4 = np.zeros((k, H, k, H))
-            G4[:, ar, :, ar] = (Ai.T @ Ai)[None]
-            return G4.reshape(k * H, k * H)
+            # the regulariser ||A^{-1} dA||^2, only when K itself is not positive definite
+            return _metric_entries(Ai, pattern)
         L, delta = _regularised_cholesky(K, delta, metric)
         if L is None:
             status, message = Status.NUMERICAL_TROUBLE, "Newton matrix could not be regularised"
@@ -313,20 +310,54 @@ def _newton_matrix(S, Ai):
     (kH, kH) float array
         Rows and columns ``(h, c)`` of ``theta`` (row-major); the Hessian term
         is ``Ai[c, g] Ai[d, h]`` at ``((h, c), (g, d))`` for ``c, d < k``.
+        Stored column-major, the order LAPACK takes, so that a factorisation needs
+        no transposing copy.
     """
     k = Ai.shape[0]
     H = k + 1
-    K = np.empty((k * H, k * H))
-    K4 = K.reshape(k, H, k, H)
+    KT = np.empty((k * H, k * H))  # K's transpose row-major: K column-major
+    T4 = KT.reshape(k, H, k, H)  # T4[g, d, h, c] = K[(h, c), (g, d)]
     # written in place (an einsum into the strided view), then the Grams added: half the
     # time of adding a (k, k, k, k) temporary to a broadcast copy (TUNING.md)
-    np.einsum("cg,dh->hcgd", Ai, Ai, out=K4[:, :k, :, :k])
-    K4[:, k, :, :] = 0.0
-    K4[:, :k, :, k] = 0.0
-    K4 += S[k][None, :, None, :]
+    np.einsum("cg,dh->gdhc", Ai, Ai, out=T4[:, :k, :, :k])
+    T4[:, :, :, k] = 0.0
+    T4[:, k, :, :k] = 0.0
+    T4 += S[k].T[None, :, None, :]
     for h in range(k):
-        K4[h, :, h, :] += S[h]
-    return K
+        T4[h, :, h, :] += S[h].T
+    return KT.T
+
+
+def _metric_pattern(k, H):
+    """Where the metric of :func:`_metric_entries` has entries: ``((h, c), (g, c))`` for
+    ``h, g, c < k`` (``c`` fastest), then the diagonal of the rows of ``b``; (k^3 + k,) rows
+    and columns of the Newton matrix."""
+    hh, gg, cc = np.meshgrid(np.arange(k), np.arange(k), np.arange(k), indexing="ij")
+    b_rows = np.arange(k) * H + k
+    return (np.concatenate([(hh * H + cc).ravel(), b_rows]),
+            np.concatenate([(gg * H + cc).ravel(), b_rows]))
+
+
+def _metric_entries(Ai, pattern):
+    """The metric ``||A^{-1} dA||^2`` of :func:`_regularised_cholesky` by its entries:
+    ``(A^{-T} A^{-1})[h, g]`` at ``((h, c), (g, c))`` for ``h, g, c < k``, and zeros on the
+    rest of the diagonal (the rows of ``b``).
+
+    Parameters
+    ----------
+    Ai : (k, k) float array
+        ``A^{-1}``.
+    pattern : tuple
+        :func:`_metric_pattern` of ``k`` and ``H``.
+
+    Returns
+    -------
+    rows, cols, values : (k^3 + k,) arrays
+        Every diagonal entry once.
+    """
+    k = Ai.shape[0]
+    return pattern[0], pattern[1], np.concatenate([np.repeat((Ai.T @ Ai).ravel(), k),
+                                                   np.zeros(k)])
 
 
 def _facet_rows(Z, mask):
@@ -370,6 +401,28 @@ def _pair_grams(sig, Z, mask=None, facet_rows=None):
     return S
 
 
+def _metric_with_shift(G, n):
+    """``(rows, cols, values)`` of the metric ``G`` (dense (n, n) or already by entries, with
+    every diagonal entry), its diagonal shifted by ``1e-12 max |diag G|``: the same values as
+    shifting the dense matrix, without (n, n) temporaries."""
+    if isinstance(G, tuple):
+        rows, cols, values = (np.asarray(a) for a in G)
+        values = np.array(values, dtype=float)
+    else:
+        G = np.asarray(G, dtype=float)
+        off = G != 0
+        np.fill_diagonal(off, False)
+        r, c = np.nonzero(off)
+        diag = np.arange(n)
+        rows, cols = np.concatenate([r, diag]), np.concatenate([c, diag])
+        values = np.concatenate([G[r, c], np.diag(G)])
+    on_diag = rows == cols
+    shift = 1e-12 * max(float(np.abs(values[on_diag]).max()) if on_diag.any() else 0.0,
+                        1e-300)
+    values[on_diag] += shift
+    return rows, cols, values
+
+
 def _regularised_cholesky(K, delta, G=None):
     r"""Cholesky factor of ``K + delta G`` with the least ``delta`` tried.
 
@@ -386,9 +439,9 @@ def _regularised_cholesky(K, delta, G=None):
     K : (n, n) float array
     delta : float
         The last iteration's ``delta``.
-    G : (n, n) float array, or callable returning one, optional
-        A callable is called only when ``K`` itself is not positive definite, and must
-        return a new array (its diagonal is changed in place).
+    G : (n, n) float array, ``(rows, cols, values)`` of its nonzero entries with every
+        diagonal entry once, or a callable returning either, optional
+        A callable is called only when ``K`` itself is not positive definite.
 
     Returns
     -------
@@ -404,20 +457,27 @@ def _regularised_cholesky(K, delta, G=None):
         top = DELTA_MAX * max(float(np.abs(np.diag(K)).max()), 1.0)
     else:
         top = 1.0 + 1e-9  # K + G is positive definite (see above) up to round-off
-    Gm = None
+    Gm = None  # (rows, cols, values) of the metric, its diagonal shifted
     d = delta / DELTA_SHRINK if delta >= 3e-8 else 0.0
     while True:
         if d > 0 and Gm is None:
             if identity:
-                Gm = np.eye(n)
+                diag = np.arange(n)
+                Gm = (diag, diag, np.ones(n))
             else:
-                # a fresh copy (a callable's own), its diagonal shifted in place: the same
-                # values as adding a scaled identity, without the (n, n) temporaries
-                Gm = G() if callable(G) else np.array(G, dtype=float)
-                Gm.flat[:: n + 1] += 1e-12 * max(float(np.abs(np.diag(Gm)).max()), 1e-300)
+                Gm = _metric_with_shift(G() if callable(G) else G, n)
+            at = Gm[1] * n + Gm[0]  # flat indices of the entries in column-major order
+        if d > 0:
+            # K + d G in the column-major order LAPACK takes (the same values as the dense
+            # sum, without its temporaries and the copy the wrapper would make of it)
+            Kd = np.array(K, order="F")
+            Kd.T.reshape(-1)[at] += d * Gm[2]
         with (blas_threads(FACTOR_THREADS) if n >= FACTOR_THREADS_MIN_N
               else contextlib.nullcontext()):
-            L, info = dpotrf(K + d * Gm if d > 0 else K, lower=1, clean=1)
+            if d > 0:
+                L, info = dpotrf(Kd, lower=1, clean=1, overwrite_a=1)
+            else:
+                L, info = dpotrf(K, lower=1, clean=1)
         if info == 0 and np.isfinite(np.diag(L)).all():
             return L, d
         if d >= top:
@@ -426,7 +486,9 @@ def _regularised_cholesky(K, delta, G=None):
     if identity:
         return None, delta
     # round-off at delta = 1: the identity rule as the last resort
-    return _regularised_cholesky(K + Gm, 0.0, None)
+    KG = K.copy()
+    KG[Gm[0], Gm[1]] += Gm[2]
+    return _regularised_cholesky(KG, 0.0, None)
 
 
 def _cho_solve(L, r):
