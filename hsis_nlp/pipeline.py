@@ -484,10 +484,11 @@ def closest_flat_stage(values, options, log):
     # a budget's stop: how fast E was still falling, so that the user can judge more
     # iterations (the optimality of single iterations jumps about: TUNING.md)
     rate = None
+    # (the histories begin with entries that each stand for many steps: the start, the
+    # ALS start, the subsample phases, the warm-up's end: the window stays after them)
     if res.status is Status.ITERATION_LIMIT and base == "varpro":
-        rate = recent_decrease(res.history)
+        rate = recent_decrease(res.history, min(RECENT_ITERATIONS, res.iterations))
     elif res.status is Status.ITERATION_LIMIT and base == "alternating":
-        # the warm-up's sweeps hold the subsample's E: only full sweeps are compared
         rate = recent_decrease(res.history, min(ALS_RECENT_SWEEPS, n_full))
     falling = ""
     if rate is not None:

@@ -134,7 +134,8 @@ def test_recent_decrease_is_the_relative_fall_per_iteration_over_the_last_ones()
 def test_a_flat_stopped_by_its_budget_says_how_fast_e_was_still_falling(small):
     noise = make_animation(n_handles=4, n_poses=5, shape="tube", resolution=10, seed=3,
                            noise=1e-3)
-    for solver, per in (("varpro", "iteration"), ("alternating", "sweep")):
+    # varpro: its 4 iterations on all vertices, not the start and ALS entries before them
+    for solver, per, n in (("varpro", "iteration", 4), ("alternating", "sweep", 5)):
         lines = []
         _, report = skin(noise, handles=4, refine=False, flat_solver=solver,
                          flat_options={"max_iter": 4, "tol": 0.0},
@@ -144,7 +145,7 @@ def test_a_flat_stopped_by_its_budget_says_how_fast_e_was_still_falling(small):
         rate = flat["recent_decrease"]
         assert 0 < rate < 1
         said = [m for m in lines if "still falling" in m]
-        assert said and re.search(f"by {rate:.1e} per {per} over the last [1-9]", said[0]), lines
+        assert said and f"by {rate:.1e} per {per} over the last {n}" in said[0], lines
     # a flat that converged has nothing to say about it
     _, done = skin(small, handles=3, refine=False, flat_solver="varpro",
                    flat_options={"tol": 1e-10})
