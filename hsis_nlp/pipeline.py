@@ -482,10 +482,10 @@ def closest_flat_stage(values, options, log):
         log.say("closest flat", f"{options.flat_solver} on {flat.n} variables ...")
         res = solve(flat, options.flat_solver, fopts)
     # a budget's stop: how fast E was still falling, so that the user can judge more
-    # iterations (the optimality of single iterations jumps about: TUNING.md)
+    # iterations (the optimality of single iterations jumps about: TUNING.md); the window
+    # stays within the last steps, after the history's first entries (the start, the ALS
+    # start, the subsample phases, the warm-up's end), which each stand for many
     rate = None
-    # (the histories begin with entries that each stand for many steps: the start, the
-    # ALS start, the subsample phases, the warm-up's end: the window stays after them)
     if res.status is Status.ITERATION_LIMIT and base == "varpro":
         rate = recent_decrease(res.history, min(RECENT_ITERATIONS, res.iterations))
     elif res.status is Status.ITERATION_LIMIT and base == "alternating":

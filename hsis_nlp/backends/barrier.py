@@ -406,8 +406,7 @@ def _metric_with_shift(G, n):
     every diagonal entry), its diagonal shifted by ``1e-12 max |diag G|``: the same values as
     shifting the dense matrix, without (n, n) temporaries."""
     if isinstance(G, tuple):
-        rows, cols, values = (np.asarray(a) for a in G)
-        values = np.array(values, dtype=float)
+        rows, cols, values = np.asarray(G[0]), np.asarray(G[1]), np.array(G[2], dtype=float)
     else:
         G = np.asarray(G, dtype=float)
         off = G != 0
