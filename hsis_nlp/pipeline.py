@@ -548,6 +548,9 @@ def mves_stage(values, options, log):
                                                        options.mves_rounds, options.mves_options,
                                                        solves, deadline),
         outlier_fraction=options.outlier_fraction, seed=options.seed, max_time=limit,
+        # barrier rounds: every facet of a point (fewer rounds at the same cost per
+        # iteration); IPOPT's rounds the near facets only (TUNING.md)
+        whole_points=options.mves_rounds == "barrier",
         progress=lambda m: log.count("mves", None, None, m),
     )
     if not simplex.complete:
@@ -569,6 +572,7 @@ def mves_stage(values, options, log):
         "complete": bool(simplex.complete),
         "message": simplex.message,
         "working_set": int(simplex.working_set.size),
+        "constraints": simplex.constraints,
         "excluded": int(simplex.excluded.size),
         "status": last.status.value,
         "final_solver": last.solver,

@@ -182,6 +182,9 @@ def test_mves_round_solvers_agree_and_ipopt_finishes_what_the_barrier_does_not(m
     assert fast["stages"]["mves"]["solver_options"]["barrier"]["final"]["tol"] > 0
     assert pure["stages"]["mves"]["solver_options"]["barrier"] is None
     assert mp["barrier_iterations"] == 0 and mp["ipopt_iterations"] == mp["iterations"]
+    # barrier rounds hold every facet of each working-set point; IPOPT's only the near ones
+    assert mf["constraints"] == 6 * mf["working_set"]
+    assert 0 < mp["constraints"] < 6 * mp["working_set"]
     # the barrier solves its final rounds to its KKT tolerance: no second solver, and the
     # report says so
     assert mf["ipopt_solves"] == 0 and mf["status"] == "success"

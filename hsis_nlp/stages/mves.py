@@ -416,6 +416,8 @@ class SimplexResult:
     results : list of Result
         One per working-set solve.
     working_set : (m,) int array
+    constraints : int
+        The (point, facet) pairs of the last working set.
     excluded : (e,) int array
         Points discarded as outliers (robust variant).
     complete : bool
@@ -437,6 +439,7 @@ class SimplexResult:
     seconds: float = 0.0
     complete: bool = True
     message: str = ""
+    constraints: int = 0
 
 
 def _strictly_enclosing(A, b, z, facets, margin=START_MARGIN):
@@ -567,7 +570,11 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
         A point added brings the pairs of every facet with ``w_ih < near / H``
         (and every facet it violates).
     whole_points : bool
-        Add every facet of a point instead (the plain point working set).
+        Add every facet of a point instead (the plain point working set):
+        more constraints per round, fewer rounds. The pipeline's barrier
+        rounds use it, whose cost is the Newton matrix's factorisation, the
+        same for any working set; IPOPT's rounds pay per constraint and use
+        the pairs (TUNING.md).
     progress : callable, optional
         ``progress(message)``.
 
@@ -678,4 +685,4 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     corners = simplex_vertices(A_out, b_out)
     weights = barycentric(A_out, b_out, z)
     return SimplexResult(A_out, b_out, corners, weights, results, keep[ws], excluded,
-                         time.perf_counter() - t0, complete, message)
+                         time.perf_counter() - t0, complete, message, int(pairs[ws].sum()))
