@@ -723,10 +723,14 @@ def test_barrier_newton_matrix_is_the_pairs_gauss_newton_part_plus_the_logdet_he
     K = _newton_matrix(_pair_grams(sig, Z, mask), Ai)
     # the facets' rows kept through a solve give the same sums, as does the unmasked sum
     # (sig is zero off the mask)
-    from hsis_nlp.backends.barrier import _facet_rows
+    from hsis_nlp.backends.barrier import _facet_rows, _packed_products
 
     np.testing.assert_allclose(_pair_grams(sig, Z, mask, _facet_rows(Z, mask)),
                                _pair_grams(sig, Z), rtol=1e-12, atol=1e-12)
+    # and one product with the packed outer products (both triangles filled)
+    packed = _pair_grams(sig, Z, mask, _packed_products(Z))
+    np.testing.assert_allclose(packed, _pair_grams(sig, Z), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(packed, packed.transpose(0, 2, 1))
     # J^T Sigma J from the Jacobian rows of the pairs: w_ih = theta_h . zh_i (h < k),
     # w_ik = 1 - sum_h theta_h . zh_i; theta flattened row-major
     Kc = np.zeros((k * H, k * H))

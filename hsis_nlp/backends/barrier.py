@@ -31,6 +31,7 @@ short of ``tol``. ``Result.optimality`` is the KKT error of the point returned.
 
 import contextlib
 import time
+from typing import NamedTuple
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotrs
@@ -71,9 +72,14 @@ MIN_STEP = 1e-14
 #: LAPACK threads of the Newton matrix's Cholesky factorisation from this order on (the
 #: rest of the stage runs BLAS on one thread; see TUNING.md)
 FACTOR_THREADS, FACTOR_THREADS_MIN_N = 2, 300
-#: most values of the per-facet copies of the working set's rows (_facet_rows) kept
-#: through a solve (8 bytes each); above, each iteration gathers them again
+#: most values of the arrays the pair Grams keep through a solve (_facet_rows,
+#: _packed_products; 8 bytes each); above, each iteration gathers the rows again
 FACET_ROWS_MAX = 8_000_000
+#: the pair Grams by one product with the points' packed outer products
+#: (:func:`_packed_products`) when at least this fraction of the (point, facet) pairs is in
+#: the working set and the (N, H(H+1)/2) array has at most FACET_ROWS_MAX values; else a
+#: product per facet over its pairs (TUNING.md)
+PACKED_MIN_DENSITY = 0.3
 #: inertia correction (IPOPT's): first delta, growth while small / large, decrease, bounds
 DELTA_FIRST, DELTA_GROW_SMALL, DELTA_GROW, DELTA_SHRINK = 1e-4, 100.0, 8.0, 3.0
 DELTA_MIN, DELTA_MAX = 1e-20, 1e20
@@ -155,8 +161,13 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
             raise SolverError("barrier: lam_g0 holds NaN or Inf; pass finite multipliers or none")
     theta = _theta_from_x(x0, H)
     Z = np.column_stack([z, np.ones(N)])
-    # each facet's rows, kept through the solve unless that copy would be large
-    facet_rows = _facet_rows(Z, mask) if mask.sum() * H <= FACET_ROWS_MAX else None
+    # the parts of the pair Grams fixed through the solve: the points' packed outer
+    # products when most pairs are in, else each facet's rows (unless either is large)
+    facet_rows = None
+    if mask.mean() >= PACKED_MIN_DENSITY and N * H * (H + 1) // 2 <= FACET_ROWS_MAX:
+        facet_rows = _packed_products(Z)
+    elif mask.sum() * H <= FACET_ROWS_MAX:
+        facet_rows = _facet_rows(Z, mask)
     t0 = time.perf_counter()
     pair_idx = np.flatnonzero(mask)  # the pairs' flat indices, in the order of W[mask]
 
@@ -376,22 +387,44 @@ def _facet_rows(Z, mask):
     return [(rows, Z[rows]) for rows in (np.flatnonzero(mask[:, h]) for h in range(Z.shape[1]))]
 
 
+class _PackedProducts(NamedTuple):
+    """The upper triangles of every ``zh_i zh_i^T``: ``P[i, t] = zh_i[r_t] zh_i[c_t]``."""
+
+    P: np.ndarray  # (N, H(H+1)/2)
+    r: np.ndarray  # (H(H+1)/2,) row of each entry
+    c: np.ndarray  # (H(H+1)/2,) column
+
+
+def _packed_products(Z):
+    """:class:`_PackedProducts` of the rows of ``Z`` (N, H), for :func:`_pair_grams`."""
+    r, c = np.triu_indices(Z.shape[1])
+    return _PackedProducts(Z[:, r] * Z[:, c], r, c)
+
+
 def _pair_grams(sig, Z, mask=None, facet_rows=None):
     """``S_h = sum_i sig_ih zh_i zh_i^T`` (H, H, H) without an (N, H^2) array.
 
     Parameters
     ----------
     sig : (N, H) float array
+        Zero outside ``mask``.
     Z : (N, H) float array
         ``zh_i = [z_i; 1]``.
     mask : (N, H) bool array, optional
         The pairs with ``sig_ih != 0``: each sum runs over its facet's pairs
         only (a working-set point brings the pairs of a few facets).
-    facet_rows : list, optional
-        :func:`_facet_rows` of ``Z`` and ``mask``, when already computed.
+    facet_rows : list or _PackedProducts, optional
+        :func:`_facet_rows` of ``Z`` and ``mask``, or :func:`_packed_products` of ``Z``
+        (then every facet's Gram comes from one product, ``sig^T P``, whatever the
+        mask), when already computed.
     """
     H = sig.shape[1]
     S = np.empty((H, H, H))
+    if isinstance(facet_rows, _PackedProducts):
+        upper = sig.T @ facet_rows.P  # (H, H(H+1)/2)
+        S[:, facet_rows.r, facet_rows.c] = upper
+        S[:, facet_rows.c, facet_rows.r] = upper
+        return S
     if mask is None:
         for h in range(H):
             np.dot(Z.T * sig[:, h], Z, out=S[h])
