@@ -483,6 +483,25 @@ def test_barrier_and_ipopt_agree_and_warm_start_each_other():
                                        atol=1e-5)
 
 
+def test_barrier_gives_the_same_solve_with_or_without_its_kept_gram_parts(monkeypatch):
+    from hsis_nlp.backends import barrier
+    from hsis_nlp.stages.mves import mves_problem
+
+    rng = np.random.default_rng(3)
+    S = rng.standard_normal((5, 4))
+    z = np.vstack([S, rng.dirichlet(np.ones(5), 295) @ S])
+    sparse = (rng.random((300, 5)) < 0.25) | (np.arange(300) < 5)[:, None]
+    for facets in (None, sparse):  # every pair (packed products) / few (each facet's rows)
+        prob = mves_problem(z, facets=facets)
+        kept = solve(prob, "barrier", {"tol": 1e-10})
+        with monkeypatch.context() as m:
+            m.setattr(barrier, "FACET_ROWS_MAX", 0)  # nothing kept: the sums over the rows
+            bare = solve(prob, "barrier", {"tol": 1e-10})
+        assert kept.ok and bare.ok
+        assert bare.objective == pytest.approx(kept.objective, rel=1e-10)
+        np.testing.assert_allclose(bare.x, kept.x, rtol=0, atol=1e-8)
+
+
 def test_barrier_warm_mu_is_the_complementarity_of_a_warm_start():
     from hsis_nlp.backends import barrier
     from hsis_nlp.stages.mves import mves_problem

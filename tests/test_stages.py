@@ -250,6 +250,24 @@ def test_mves_point_pairs_and_whole_points_both_enclose_everything():
     assert abs(vol(a) - vol(b)) < 1e-3
 
 
+def test_mves_reports_the_working_set_it_solved_when_the_rounds_run_out():
+    import re
+
+    rng = np.random.default_rng(6)
+    z = rng.standard_normal((2000, 4))
+    said = []
+    for whole in (True, False):
+        res = enclosing_simplex(z, _ipopt, max_rounds=1, whole_points=whole,
+                                progress=said.append)
+        assert not res.complete and len(res.results) == 1
+        points, pairs = map(int, re.search(r"(\d+) points, (\d+) constraints",
+                                           said[-2]).groups())
+        # the round's points and pairs, not the ones added after it for a round not run
+        assert (res.working_set.size, res.constraints) == (points, pairs)
+        if whole:
+            assert pairs == 5 * points
+
+
 def test_mves_time_limit_still_encloses_every_point():
     rng = np.random.default_rng(6)
     z = rng.standard_normal((2000, 4))

@@ -168,6 +168,8 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         facet_rows = _packed_products(Z)
     elif mask.sum() * H <= FACET_ROWS_MAX:
         facet_rows = _facet_rows(Z, mask)
+    # every pair in and nothing kept: the sums over all rows, without gathering them
+    gram_mask = None if facet_rows is None and mask.all() else mask
     t0 = time.perf_counter()
     pair_idx = np.flatnonzero(mask)  # the pairs' flat indices, in the order of W[mask]
 
@@ -245,7 +247,7 @@ def solve(problem, options=None, x0=None, algorithm=None, lam_g0=None, lam_x0=No
         phi = -ld - mu * log_barrier(W)
         Wsafe = np.where(mask, W, 1.0)
         sig = np.where(mask, lam / Wsafe, 0.0)
-        S = _pair_grams(sig, Z, mask, facet_rows)
+        S = _pair_grams(sig, Z, gram_mask, facet_rows)
         K = _newton_matrix(S, Ai)
 
         def metric(Ai=Ai):
@@ -398,11 +400,13 @@ class _PackedProducts(NamedTuple):
 def _packed_products(Z):
     """:class:`_PackedProducts` of the rows of ``Z`` (N, H), for :func:`_pair_grams`."""
     r, c = np.triu_indices(Z.shape[1])
-    return _PackedProducts(Z[:, r] * Z[:, c], r, c)
+    P = Z[:, r]
+    P *= Z[:, c]  # in place: one (N, H(H+1)/2) array at a time
+    return _PackedProducts(P, r, c)
 
 
 def _pair_grams(sig, Z, mask=None, facet_rows=None):
-    """``S_h = sum_i sig_ih zh_i zh_i^T`` (H, H, H) without an (N, H^2) array.
+    """``S_h = sum_i sig_ih zh_i zh_i^T`` (H, H, H), a product per facet or one in all.
 
     Parameters
     ----------

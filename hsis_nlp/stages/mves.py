@@ -416,8 +416,9 @@ class SimplexResult:
     results : list of Result
         One per working-set solve.
     working_set : (m,) int array
+        The points of the last working set solved.
     constraints : int
-        The (point, facet) pairs of the last working set.
+        Its (point, facet) pairs.
     excluded : (e,) int array
         Points discarded as outliers (robust variant).
     complete : bool
@@ -572,9 +573,9 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     whole_points : bool
         Add every facet of a point instead (the plain point working set):
         more constraints per round, fewer rounds. The pipeline's barrier
-        rounds use it, whose cost is the Newton matrix's factorisation, the
-        same for any working set; IPOPT's rounds pay per constraint and use
-        the pairs (TUNING.md).
+        rounds use it, whose iterations cost mostly the Newton matrix's
+        factorisation, of a size fixed by H; IPOPT's rounds pay per
+        constraint and use the pairs (TUNING.md).
     progress : callable, optional
         ``progress(message)``.
 
@@ -617,12 +618,14 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     lam = np.zeros((zk.shape[0], H))  # multipliers of the last solve, per pair (warm start)
     lam_eq = None
     complete, message, n_out = False, f"{max_rounds} rounds", N
+    solved_ws, solved_pairs = np.zeros(0, dtype=int), 0
     for rnd in range(max_rounds):
         ws = np.flatnonzero(pairs.any(axis=1))
         sub = pairs[ws]
         A0, b0 = _facets_pushed(A, b, zk[ws], sub)
         prob = mves_problem(zk[ws], A0, b0, facets=sub)
         n_in = int(sub.sum())
+        solved_ws, solved_pairs = ws, n_in  # what the report states, whatever comes next
         lam_g0 = None
         if lam_eq is not None:
             lam_g0 = np.concatenate([lam[ws][sub], lam_eq])
@@ -667,7 +670,6 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
                     pairs[pick] = True
                 else:
                     pairs[pick] |= w[pick] < float(near) / H
-    ws = np.flatnonzero(pairs.any(axis=1))
     if not complete:
         A, b = _strictly_enclosing(A, b, zk, np.ones((zk.shape[0], H), bool),
                                   margin=FINAL_MARGIN)
@@ -684,5 +686,5 @@ def enclosing_simplex(z, solve, options=None, outlier_fraction=0.0, tol=ENCLOSUR
     b_out = b - A_out @ mu
     corners = simplex_vertices(A_out, b_out)
     weights = barycentric(A_out, b_out, z)
-    return SimplexResult(A_out, b_out, corners, weights, results, keep[ws], excluded,
-                         time.perf_counter() - t0, complete, message, int(pairs[ws].sum()))
+    return SimplexResult(A_out, b_out, corners, weights, results, keep[solved_ws], excluded,
+                         time.perf_counter() - t0, complete, message, solved_pairs)
