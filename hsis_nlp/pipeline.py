@@ -548,8 +548,9 @@ def mves_stage(values, options, log):
                                                        options.mves_rounds, options.mves_options,
                                                        solves, deadline),
         outlier_fraction=options.outlier_fraction, seed=options.seed, max_time=limit,
-        # barrier rounds: every facet of a point (fewer rounds at the same cost per
-        # iteration); IPOPT's rounds the near facets only (TUNING.md)
+        # barrier rounds: every facet of a point (fewer rounds; an iteration costs mostly
+        # the factorisation, of a size fixed by H); IPOPT's rounds, which pay per
+        # constraint, the near facets only (TUNING.md)
         whole_points=options.mves_rounds == "barrier",
         progress=lambda m: log.count("mves", None, None, m),
     )
