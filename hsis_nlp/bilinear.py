@@ -259,7 +259,14 @@ def _gram_parts(W, Y, constants):
     """The two parts of :func:`_augmented_gram`: ``coef`` (H(H+1)/2 + 1, 10), whose
     product with ``vvT`` is the quadratic part (and the trace row), and ``lin`` (H, N),
     the linear part to subtract from the last row of each packed column."""
-    vbT = constants.vbT
+    coef, F = _gram_coef(W)
+    return coef, _gram_lin(F, Y, constants.vbT)
+
+
+def _gram_coef(W):
+    """``coef`` of :func:`_gram_parts` (from ``W`` alone) and ``F`` (3P, 4H), the columns
+    of ``W`` reordered to ``[B_c, p_c]`` for each homogeneous column ``c``: what
+    :func:`_gram_lin` needs."""
     H = W.shape[1]
     k = H - 1
     off, rows, cols = _packed_layout(H)
@@ -272,21 +279,30 @@ def _gram_parts(W, Y, constants):
     coef[:T] = (Q + Q.transpose(2, 1, 0, 3))[_PAIR_C, rows[:, None], _PAIR_D, cols[:, None]]
     coef[:T, _PAIR_C == _PAIR_D] *= 0.5
     coef[T] = coef[off[:k]].sum(axis=0)  # trace of the M^T M block
+    return coef, F
+
+
+def _gram_lin(F, Y, vbT):
+    """``lin`` (H, N) of :func:`_gram_parts` from ``F`` (3P, 4H) of :func:`_gram_coef`,
+    ``Y`` (N, 3P) and ``vbT`` (4, N): ``sum_c vbar_ic [B_c, p_c]^T y_i``, its last row
+    doubled."""
+    H = F.shape[1] // 4
     X = F.T @ Y.T  # (4H, N): [B_c, p_c]^T y_i
     lin = X[:H] * vbT[0]
     for c in range(1, 4):
         lin += X[c * H:(c + 1) * H] * vbT[c]
-    lin[k] *= 2.0
-    return coef, lin
+    lin[H - 1] *= 2.0
+    return lin
 
 
-def _gram_schur_solve(W, vb, Y, constants, ridge):
+def _gram_schur_solve(W, vb, Y, constants, ridge, coef=None):
     """:func:`_packed_schur_solve` of :func:`_augmented_gram` with ``delta = ridge trace
     + 1e-300``: rows ``[1, x, 1]`` (H+1, N) and the Schur complements (N,).
 
     The compiled kernel builds each vertex's matrix where it is eliminated, a block of
     vertices at a time, so the (H(H+1)/2, N) array is never written; numpy's path forms
-    it and calls :func:`_packed_schur_solve`.
+    it and calls :func:`_packed_schur_solve`. ``coef``: :func:`_gram_coef` of ``W`` when
+    already computed (for several parts of the vertices).
     """
     if constants is None:
         constants = flat_constants(vb, Y)
@@ -297,7 +313,8 @@ def _gram_schur_solve(W, vb, Y, constants, ridge):
         return _packed_schur_solve(Ap[:-1], H, ridge * Ap[-1] + 1e-300)
     import ctypes
 
-    coef, lin = _gram_parts(W, Y, constants)
+    coef, F = _gram_coef(W) if coef is None else coef
+    lin = _gram_lin(F, Y, constants.vbT)
     N = constants.vbT.shape[1]
     vvT = np.ascontiguousarray(constants.vvT, dtype=np.float64)
     yy = np.ascontiguousarray(constants.yy, dtype=np.float64)
@@ -469,18 +486,30 @@ def _flat_solve(W, vb, Y, ridge=1e-12, constants=None):
     R^{-1} (z' - c)``), so that the result does not depend on how well the
     caller's basis is conditioned; a rank-deficient ``B`` is used as given.
     """
+    (rows,), (energy,) = _in_orthonormal_gauge(
+        W, lambda Wg: tuple([a] for a in _gram_schur_solve(Wg, vb, Y, constants, ridge)))
+    return rows, energy
+
+
+def _in_orthonormal_gauge(W, solve):
+    """``solve(W')`` (lists of rows ``[1, z', 1]`` (H+1, N_j) and of energies (N_j,)) at
+    the orthonormal gauge ``W'`` of ``W`` (:func:`orthonormal_gauge`), the rows brought
+    back to ``W``'s gauge in place (``z = R^{-1} (z' - c)``) and the energies clipped
+    at 0; a rank-deficient ``B`` is solved as given."""
     H = W.shape[1]
     Wq, R, c = orthonormal_gauge(W)
     d = np.abs(np.diag(R))
     gauge = H > 1 and d.min() > 1e-12 * max(d.max(), 1e-300)
-    ones_z_one, energy = _gram_schur_solve(Wq if gauge else W, vb, Y, constants, ridge)
+    rows, energies = solve(Wq if gauge else W)
     if gauge:
-        zq = ones_z_one[1:H]
-        zq -= c[:, None]
         # R^{-1} as a matrix product: the triangular solves' call overhead is larger
         # (called hundreds of times per flat stage; TUNING.md)
-        ones_z_one[1:H] = np.linalg.inv(R) @ zq
-    return ones_z_one, np.maximum(energy, 0.0)
+        Rinv = np.linalg.inv(R)
+        for r in rows:
+            zq = r[1:H]
+            zq -= c[:, None]
+            r[1:H] = Rinv @ zq
+    return rows, [np.maximum(e, 0.0) for e in energies]
 
 
 def flat_coordinates(W, vb, Y, ridge=1e-12, constants=None):
@@ -521,10 +550,16 @@ def _handles_from_rows(CT, vbT, Y, ridge=1e-12):
     """:func:`handles_given_coefficients` from ``C^T`` (H, N) and ``vb^T`` (4, N)."""
     H, N = CT.shape
     KT = (vbT[:, None, :] * CT[None]).reshape(4 * H, N)
-    S = KT @ KT.T
-    S.flat[::4 * H + 1] += ridge * np.trace(S) / (4 * H)
-    Gt = np.linalg.solve(S, KT @ Y)  # (4H, 3P)
-    return np.ascontiguousarray(Gt.T).reshape(-1, H)
+    return _handles_from_normal(KT @ KT.T, KT @ Y, ridge)
+
+
+def _handles_from_normal(S, KY, ridge=1e-12):
+    """The flat ``W`` (12P, H) whose ``G^T = S^{-1} K Y`` for the ALS normal matrix ``S``
+    (4H, 4H), ridged in place by ``ridge`` times its mean diagonal, and ``K Y`` (4H, 3P)."""
+    n = S.shape[0]
+    S.flat[::n + 1] += ridge * np.trace(S) / n
+    Gt = np.linalg.solve(S, KY)  # (4H, 3P)
+    return np.ascontiguousarray(Gt.T).reshape(-1, n // 4)
 
 
 def handles_given_coefficients(C, vb, Y, ridge=1e-12):

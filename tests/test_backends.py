@@ -365,8 +365,8 @@ def test_varpro_converges_to_the_optimum(method):
 
 def test_varpro_optimality_is_the_decrease_of_one_als_half_step():
     from hsis_nlp.backends.varpro import _Point, orthonormal_flat
-    from hsis_nlp.bilinear import (flat_constants, flat_coordinates, handles_given_coefficients,
-                                   reconstruct)
+    from hsis_nlp.bilinear import flat_coordinates, handles_given_coefficients, reconstruct
+    from hsis_nlp.flat_data import FlatData
 
     problem = synthetic("closest_flat")
     st = problem.structure
@@ -378,7 +378,7 @@ def test_varpro_optimality_is_the_decrease_of_one_als_half_step():
     C = np.column_stack([np.ones(len(z)), z])
     E = float(((reconstruct(W, C, vb) - Y) ** 2).sum())
     E_half = float(((reconstruct(handles_given_coefficients(C, vb, Y), C, vb) - Y) ** 2).sum())
-    theta = _Point(W, vb, Y, flat_constants(vb, Y)).optimality
+    theta = _Point(W, FlatData(vb, Y)).optimality
     assert theta == pytest.approx(r.optimality, rel=1e-6)
     assert (E - E_half) / E == pytest.approx(theta, rel=1e-5)
 
@@ -793,7 +793,7 @@ def repeated_poses_flat():
 def test_flat_back_ends_work_on_the_principal_coordinates_of_the_data(repeated_poses_flat,
                                                                        solver, opts):
     from hsis_nlp.backends.varpro import _Point, orthonormal_flat
-    from hsis_nlp.bilinear import flat_constants
+    from hsis_nlp.flat_data import FlatData
 
     problem = repeated_poses_flat
     st = problem.structure
@@ -811,7 +811,7 @@ def test_flat_back_ends_work_on_the_principal_coordinates_of_the_data(repeated_p
     if solver == "varpro":
         assert coarse.ok and coarse.optimality < 1e-10
         W = orthonormal_flat(st.to_W(coarse.x))
-        assert _Point(W, st.vb, st.Y, flat_constants(st.vb, st.Y)).optimality < 1e-9
+        assert _Point(W, FlatData(st.vb, st.Y)).optimality < 1e-9
         assert coarse.objective == pytest.approx(full.objective, rel=0.02)
 
 

@@ -23,8 +23,8 @@ import time
 
 import numpy as np
 
-from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _flat_solve, _handles_from_rows, \
-    flat_constants, flat_energy
+from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, flat_constants, flat_energy
+from ..flat_data import FlatData
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -61,26 +61,31 @@ def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=
 
     ``constants`` is :func:`~hsis_nlp.bilinear.flat_constants` of ``vb``, ``Y``
     (computed when omitted). The coefficients ``[1, z_i]`` stay as rows
-    (H, N), the layout both half-steps use. On principal coordinates
+    (H, N), the layout both half-steps use, in the vertex parts of
+    :class:`~hsis_nlp.flat_data.FlatData` (side by side on large data). On
+    principal coordinates
     (:func:`~hsis_nlp.bilinear.principal_coordinates`), ``tail`` is added to
     every energy and ``size`` is the full data's number of values; the
     sweeps stop (ITERATION_LIMIT) once the energy is at most ``floor``.
     """
-    H = W.shape[1]
     size = Y.size if size is None else size
-    cst = flat_constants(vb, Y) if constants is None else constants
-    C, e = _flat_solve(W, vb, Y, constants=cst)  # rows [1, z, 1]: C[:H] = [1, z]^T
-    E = float(e.sum()) + tail
+    data = FlatData(vb, Y, constants)
+
+    def energy(e):
+        return float(sum(part.sum() for part in e)) + tail
+
+    C, e = data.flat_solve(W)  # each part's rows [1, z, 1]
+    E = energy(e)
     hist = []
     alpha, status, message, it = ALPHA_START, Status.ITERATION_LIMIT, "iteration limit", 0
     for it in range(1, max_iter + 1):
-        Wn = _handles_from_rows(C[:H], cst.vbT, Y)
-        Cn, en = _flat_solve(Wn, vb, Y, constants=cst)
-        En = float(en.sum()) + tail
+        Wn = data.handles(C)
+        Cn, en = data.flat_solve(Wn)
+        En = energy(en)
         if extrap:
             We = W + alpha * (Wn - W)
-            Ce, ee = _flat_solve(We, vb, Y, constants=cst)
-            Ee = float(ee.sum()) + tail
+            Ce, ee = data.flat_solve(We)
+            Ee = energy(ee)
             if Ee < En:
                 Wn, Cn, En = We, Ce, Ee
                 alpha = min(alpha * ALPHA_GROW, ALPHA_MAX)

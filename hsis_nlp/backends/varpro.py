@@ -64,7 +64,8 @@ import time
 import numpy as np
 
 from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _augmented_gram, _flat_solve, \
-    _gram_schur_solve, _packed_layout, _packed_schur_solve, flat_constants
+    _gram_schur_solve, _packed_layout, _packed_schur_solve
+from ..flat_data import FlatData
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -147,9 +148,8 @@ class _Point:
     Parameters
     ----------
     W : (12P, H) float array
-    vb : (N, 4) float array
-    Y : (N, 3P) float array
-    cst : FlatConstants
+    data : FlatData
+        The rest and deformed positions (in parts: :mod:`hsis_nlp.flat_data`).
     hessian : bool
         Keep what the Gauss-Newton operator needs (the per-vertex ``M_i^T M_i``).
     solved : tuple, optional
@@ -158,27 +158,29 @@ class _Point:
         Energy added to ``E`` (the part principal coordinates leave out).
     """
 
-    def __init__(self, W, vb, Y, cst, hessian=False, solved=None, tail=0.0):
+    def __init__(self, W, data, hessian=False, solved=None, tail=0.0):
         self.W = W
         self.tail = tail
         H = W.shape[1]
         self.H, self.k = H, H - 1
         self.G = W.reshape(-1, 4 * H)
         self.B = W[:, 1:]
-        self.vbT = cst.vbT
-        N = vb.shape[0]
+        self.vbT = data.cst.vbT
         if solved is None or (hessian and self.k):
-            solved = _solved(W, vb, Y, cst, hessian, tail)
-        ones_z_one, energy, Minv = solved
-        if hessian and self.k:
-            self.Minv = Minv
+            solved = _solved(W, data, hessian, tail)
+        rows, energy, Minv = solved
         self.energy = energy
-        CT = ones_z_one[:H]  # (H, N): rows [1, z]
-        self.K = (cst.vbT[:, None, :] * CT[None]).reshape(4 * H, N)
-        self.S = self.K @ self.K.T
+        if hessian:  # the Gauss-Newton operator needs K itself (4H, N)
+            if self.k:
+                self.Minv = Minv
+            CT = np.concatenate([r[:H] for r in rows], axis=1)  # (H, N): rows [1, z]
+            self.K = (self.vbT[:, None, :] * CT[None]).reshape(4 * H, data.N)
+            self.S, KY = self.K @ self.K.T, self.K @ data.Y
+        else:  # each part's share side by side
+            self.S, KY = data.normal_terms(rows)
         # sum_i r_i K_i^T = G S - Y^T K^T, r_i = G K_i - y_i, without the (3P, N) residuals
         # (cancellation grows as g -> 0, harmless down to tiny optimality: see TUNING.md)
-        self.g = self.project(self.G @ self.S - (self.K @ Y).T)
+        self.g = self.project(self.G @ self.S - KY.T)
         S = self.S
         self.Sinv = np.linalg.inv(S + (1e-14 * np.trace(S) / S.shape[0]) * np.eye(S.shape[0]))
 
@@ -209,20 +211,24 @@ class _Point:
         return self.project(U @ self.K.T)
 
 
-def _solved(W, vb, Y, cst, hessian=False, tail=0.0):
-    """The flat solve at ``W``: rows ``[1, z, 1]`` (H+1, N), the energy ``E`` (plus
-    ``tail``) and, with ``hessian``, the inverses of the ridged ``M_i^T M_i``
-    (N, H-1, H-1) (else None)."""
+def _solved(W, data, hessian=False, tail=0.0):
+    """The flat solve at ``W`` on ``data`` (FlatData): each part's rows ``[1, z, 1]``
+    (H+1, N_j), the energy ``E`` (plus ``tail``) and, with ``hessian``, the inverses of
+    the ridged ``M_i^T M_i`` (N, H-1, H-1) (else None; with it, one part: all vertices)."""
     H = W.shape[1]
     k = H - 1
+    if not hessian:
+        rows, energies = data.solve(W, RIDGE)
+        return rows, float(sum(np.maximum(e, 0.0).sum() for e in energies)) + tail, None
+    vb, Y, cst = data.vb, data.Y, data.cst
     N = vb.shape[0]
-    if not (hessian and k):
+    if not k:
         ones_z_one, energy = _gram_schur_solve(W, vb, Y, cst, RIDGE)
-        return ones_z_one, float(np.maximum(energy, 0.0).sum()) + tail, None
+        return [ones_z_one], float(np.maximum(energy, 0.0).sum()) + tail, None
     Ap = _augmented_gram(W, vb, Y, cst)
     delta = RIDGE * Ap[-1] + 1e-300
     Minv = None
-    if hessian and k:  # before the Schur solve, which works in place on Ap
+    if k:  # before the Schur solve, which works in place on Ap
         off, rows, cols = _packed_layout(H)
         inner = rows < k
         MtM = np.zeros((N, k, k))
@@ -231,7 +237,7 @@ def _solved(W, vb, Y, cst, hessian=False, tail=0.0):
         MtM[:, np.arange(k), np.arange(k)] += delta[:, None]
         Minv = np.linalg.inv(MtM)
     ones_z_one, energy = _packed_schur_solve(Ap[:-1], H, delta)
-    return ones_z_one, float(np.maximum(energy, 0.0).sum()) + tail, Minv
+    return [ones_z_one], float(np.maximum(energy, 0.0).sum()) + tail, Minv
 
 
 def _pcg(pt, lam, max_iter, rtol):
@@ -302,12 +308,12 @@ class _Run:
         self.lam, self.nu = float(opts["lambda_init"]), 2.0
         self.status, self.message = Status.ITERATION_LIMIT, "iteration limit"
 
-    def iterate(self, pt, vb, Y, cst, yy, floor=0.0):
-        """Iterate from ``pt`` on ``vb``, ``Y`` (``cst`` their constants, ``yy`` the full
-        data's ``sum ||y_i||^2``) until a stop, the iteration budget runs out or the
-        energy is at most ``floor`` (then the status stays ITERATION_LIMIT)."""
+    def iterate(self, pt, data, yy, floor=0.0):
+        """Iterate from ``pt`` on ``data`` (FlatData; ``yy`` the full data's ``sum
+        ||y_i||^2``) until a stop, the iteration budget runs out or the energy is at
+        most ``floor`` (then the status stays ITERATION_LIMIT)."""
         opts = self.opts
-        tol, size = float(opts["tol"]), vb.shape[0] * Y.shape[1]
+        tol, size = float(opts["tol"]), data.Y.size
         memory = []
         self.pt = pt
         self.status, self.message = Status.ITERATION_LIMIT, "iteration limit"
@@ -328,13 +334,12 @@ class _Run:
                         f"time limit {opts['max_time']:g} s"
                     break
                 if self.gn:
-                    pt, self.lam, self.nu, used = _gauss_newton_step(pt, vb, Y, cst, self.lam,
+                    pt, self.lam, self.nu, used = _gauss_newton_step(pt, data, self.lam,
                                                                      self.nu, opts)
                     self.ncg += used
                     self.nfe += 1
                 else:
-                    pt, memory, trials = _lbfgs_step(pt, vb, Y, cst, memory,
-                                                     int(opts["memory"]))
+                    pt, memory, trials = _lbfgs_step(pt, data, memory, int(opts["memory"]))
                     self.nfe += trials
                 self.it += 1
                 self.pt = pt
@@ -415,37 +420,37 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     gn = opts["method"] == "gauss-newton"
     # the iterations on the data's principal coordinates (E gets what they leave out)
     pc = st.principal_coordinates(float(opts["principal_rtol"]) * hist[0][1])
-    cst = flat_constants(vb, Y)
+    full = FlatData(vb, Y)
     if pc is None:
-        Yw, cw, tail = Y, cst, 0.0
+        work, tail = full, 0.0
     else:
-        Yw, cw, tail = pc.Y, flat_constants(vb, pc.Y), pc.tail
+        work, tail = FlatData(vb, pc.Y), pc.tail
         W = pc.reduce(W)
     W = orthonormal_flat(W)
     start = None  # the flat solve at W, when the subsample phase compared it
     sub_note = ""
     if not gn:
-        Ws, n_sub_it, sub_note = _subsample_phase(W, vb, Yw, opts, deadline, tail)
+        Ws, n_sub_it, sub_note = _subsample_phase(W, vb, work.Y, opts, deadline, tail)
         if n_sub_it:  # kept only if it helped the whole problem
             Ws = orthonormal_flat(Ws)
-            at_sub, start = _solved(Ws, vb, Yw, cw, tail=tail), _solved(W, vb, Yw, cw, tail=tail)
+            at_sub, start = _solved(Ws, work, tail=tail), _solved(W, work, tail=tail)
             if at_sub[1] < start[1]:
                 W, start = Ws, at_sub
                 hist.append((time.perf_counter() - t0, at_sub[1]))
             else:
                 sub_note += " (not kept: no lower on all vertices)"
-    pt = _Point(W, vb, Yw, cw, hessian=gn, solved=start, tail=tail)
+    pt = _Point(W, work, hessian=gn, solved=start, tail=tail)
     run = _Run(opts, deadline, callback, hist, t0)
+    yy = float(full.cst.yy.sum())
     # on principal coordinates until the energy they leave out would matter
-    run.iterate(pt, vb, Yw, cw, float(cst.yy.sum()), floor=tail / PRINCIPAL_ACCEPT)
+    run.iterate(pt, work, yy, floor=tail / PRINCIPAL_ACCEPT)
     pc_note, W = "", run.pt.W
     if pc is not None:
         n_reduced = run.it
         W = pc.lift(W)
         if run.status is not Status.NUMERICAL_TROUBLE:
             # judged (and, when not converged by the full measure, finished) on all the data
-            run.iterate(_Point(orthonormal_flat(W), vb, Y, cst, hessian=gn), vb, Y, cst,
-                        float(cst.yy.sum()))
+            run.iterate(_Point(orthonormal_flat(W), full, hessian=gn), full, yy)
             W = run.pt.W
         pc_note = (f"; {n_reduced} iterations on {pc.U.shape[1]} of {Y.shape[1]} principal "
                    f"coordinates of the data, {run.it - n_reduced} on all")
@@ -541,16 +546,15 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
         if not n:
             continue
         idx = np.sort(order[:n])
-        vs, Ys = vb[idx], Y[idx]
-        cs = flat_constants(vs, Ys)
-        pt = _Point(orthonormal_flat(W), vs, Ys, cs, tail=tail * n / N)
+        sub = FlatData(vb[idx], Y[idx])
+        pt = _Point(orthonormal_flat(W), sub, tail=tail * n / N)
         memory, it = [], 0
         for it in range(1, budget + 1):
             if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
                 it -= 1
                 break
             try:
-                pt, memory, _ = _lbfgs_step(pt, vs, Ys, cs, memory, int(opts["memory"]))
+                pt, memory, _ = _lbfgs_step(pt, sub, memory, int(opts["memory"]))
             except _Stop:
                 break
         W, done = pt.W, done + it
@@ -558,7 +562,7 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
     return W, done, ", " + ", then ".join(notes)
 
 
-def _lbfgs_step(pt, vb, Y, cst, memory, m):
+def _lbfgs_step(pt, data, memory, m):
     """One L-BFGS iteration with backtracking; the new point, memory and flat solves used."""
     d = _lbfgs_direction(pt, memory)
     gd = float(np.vdot(pt.g, d))
@@ -571,15 +575,15 @@ def _lbfgs_step(pt, vb, Y, cst, memory, m):
         trials += 1
         Wt = orthonormal_flat(pt.W + step * d.reshape(pt.W.shape))
         # the energy first: a rejected trial needs no gradient
-        solved = _solved(Wt, vb, Y, cst, tail=pt.tail)
+        solved = _solved(Wt, data, tail=pt.tail)
         # E = sum ||r||^2 has gradient 2 g
         if solved[1] <= pt.energy + ARMIJO * 2.0 * step * gd:
-            new = _Point(Wt, vb, Y, cst, solved=solved, tail=pt.tail)
+            new = _Point(Wt, data, solved=solved, tail=pt.tail)
             break
         step *= 0.5
         if step < MIN_STEP:
             if memory:  # drop the curvature pairs, try the ALS step
-                return _lbfgs_step(pt, vb, Y, cst, [], m)
+                return _lbfgs_step(pt, data, [], m)
             raise _Stop("line search failed along the ALS step")
     s = new.project(new.G - pt.G)
     y = new.g - new.project(pt.g)
@@ -591,15 +595,15 @@ def _lbfgs_step(pt, vb, Y, cst, memory, m):
     return new, memory, trials
 
 
-def _gauss_newton_step(pt, vb, Y, cst, lam, nu, opts):
+def _gauss_newton_step(pt, data, lam, nu, opts):
     """One Levenberg-Marquardt iteration (Nielsen's damping update)."""
     d, used = _pcg(pt, lam, int(opts["cg_max_iter"]), float(opts["cg_tol"]))
     pred = -(2.0 * float(np.vdot(pt.g, d)) + float(np.vdot(d, pt.gauss_newton(d))))
     Wt = pt.W + d.reshape(pt.W.shape)
-    Et = float(_flat_solve(Wt, vb, Y, RIDGE, cst)[1].sum()) + pt.tail
+    Et = float(_flat_solve(Wt, data.vb, data.Y, RIDGE, data.cst)[1].sum()) + pt.tail
     rho = (pt.energy - Et) / pred if pred > 0 else -1.0
     if rho > 1e-4 and np.isfinite(Et):
-        pt = _Point(orthonormal_flat(Wt), vb, Y, cst, hessian=True, tail=pt.tail)
+        pt = _Point(orthonormal_flat(Wt), data, hessian=True, tail=pt.tail)
         lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         nu = 2.0
     else:

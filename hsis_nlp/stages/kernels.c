@@ -35,6 +35,16 @@ int hsis_threads(void) {
 #endif
 }
 
+/* the OpenMP threads of the kernels called from the calling thread from now on (no effect
+ * without OpenMP): flat_data's worker threads each run one part of the vertices on one */
+void hsis_set_threads(int n) {
+#ifdef _OPENMP
+    omp_set_num_threads(n < 1 ? 1 : n);
+#else
+    (void)n;
+#endif
+}
+
 /* ---------------------------------------------------------------------------------------
  * one vertex
  * ------------------------------------------------------------------------------------- */

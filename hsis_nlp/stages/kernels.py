@@ -31,6 +31,7 @@ VECTOR_FLAGS = ("-mavx2", "-mfma")
 _P, _I = ctypes.c_void_p, ctypes.c_int64
 _SIGNATURES = {
     "hsis_threads": (ctypes.c_int, []),
+    "hsis_set_threads": (None, [ctypes.c_int]),
     "hsis_solve_supports": (ctypes.c_int, [_P, _P, _P, _I, _I, _P, _P, _I, _I, _P]),
     "hsis_screening_scores": (ctypes.c_int, [_P, _P, _I, _I, _P, _P, _I, _P]),
     "hsis_greedy": (ctypes.c_int, [_P, _P, _P, _I, _I, _I, _I, _P, _P, _P]),
