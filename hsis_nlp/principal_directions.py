@@ -25,12 +25,15 @@ that every method returns the same basis when the leading singular values are
 distinct.
 """
 
+import contextlib
+
 import numpy as np
 import scipy.linalg
 import scipy.sparse.linalg
 from scipy.linalg.blas import dsymv, dsyrk
 
 from .errors import HsisError
+from .threads import blas_threads
 
 #: methods of :func:`principal_directions`
 METHODS = ("auto", "covariance", "gram", "svd")
@@ -42,6 +45,11 @@ LANCZOS_MIN_RATIO = 4
 
 #: bytes of the centred block (rows or columns of X) formed at a time
 BLOCK_BYTES = 32 * 2 ** 20
+
+#: BLAS threads (at most one per core) for a Gram matrix of at least THREADED_MIN_WORK
+#: multiply-adds (N D min(N, D)): one large product and its eigenpairs, with no compiled
+#: OpenMP loop beside them (see TUNING.md); smaller ones keep the caller's thread count
+THREADS, THREADED_MIN_WORK = 2, 1e10
 
 
 def _blocks(n, per_item_bytes, block_bytes):
@@ -139,10 +147,18 @@ def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
     if method == "svd":
         _, _, vt = np.linalg.svd((x - mean) * sw[:, None], full_matrices=False)
         return mean, _fixed_signs(vt[:k].T)
+    large = float(N) * D * min(N, D) >= THREADED_MIN_WORK
+    with blas_threads(THREADS) if large else contextlib.nullcontext():
+        return mean, _directions(x, mean, sw, k, method, block_bytes)
+
+
+def _directions(x, mean, sw, k, method, block_bytes):
+    """:func:`principal_directions`' directions by ``method`` ("covariance" or "gram")."""
+    N, D = x.shape
     if method == "gram":
         V = _gram_directions(x, mean, sw, k, block_bytes)
         if V is not None:
-            return mean, _fixed_signs(V)
+            return _fixed_signs(V)
         # fewer than k positive eigenvalues: the covariance route gives the same
         # leading directions and an orthonormal completion
     C = np.zeros((D, D), order="F")
@@ -150,7 +166,7 @@ def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
         Xb = (x[b] - mean) * sw[b, None]  # (n, D), C-ordered: Xb.T is (D, n) F-ordered
         C = dsyrk(1.0, Xb.T, beta=1.0, c=C, trans=0, lower=0, overwrite_c=1)
     _, V = _top_eigenvectors(C, k)
-    return mean, _fixed_signs(V)
+    return _fixed_signs(V)
 
 
 def _gram_directions(x, mean, sw, k, block_bytes):

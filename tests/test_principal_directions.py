@@ -1,5 +1,7 @@
 """The flat's start by blocked Gram matrices equals the old SVD start."""
 
+import os
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -116,3 +118,31 @@ def test_bad_arguments_are_refused_by_name(kwargs, words):
     with pytest.raises(HsisError) as e:
         pdir.principal_directions(np.ones((10, 12)), **kwargs)
     assert words in str(e.value)
+
+
+@pytest.mark.parametrize("method", ["covariance", "gram"])
+def test_a_large_gram_matrix_on_two_blas_threads_gives_the_same_directions(stage1, method,
+                                                                           monkeypatch):
+    from threadpoolctl import threadpool_info
+
+    from hsis_nlp.threads import limited_threads
+
+    x, w = stage1.x, _weights(stage1)
+    with limited_threads(1):
+        mean1, V1 = pdir.principal_directions(x, 5, weights=w, method=method)
+        monkeypatch.setattr(pdir, "THREADED_MIN_WORK", 0)  # every size counts as large
+        seen = []
+        real = pdir._directions
+
+        def spy(*args):
+            seen.append(max(i["num_threads"] for i in threadpool_info()
+                            if i["user_api"] == "blas"))
+            return real(*args)
+
+        monkeypatch.setattr(pdir, "_directions", spy)
+        mean2, V2 = pdir.principal_directions(x, 5, weights=w, method=method)
+        after = max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+    assert seen == [min(pdir.THREADS, len(os.sched_getaffinity(0)))]
+    assert after == 1  # the caller's count restored
+    assert np.array_equal(mean1, mean2)
+    np.testing.assert_allclose(V2, V1, atol=1e-10)
