@@ -301,8 +301,9 @@ def _gram_schur_solve(W, vb, Y, constants, ridge, coef=None):
 
     The compiled kernel builds each vertex's matrix where it is eliminated, a block of
     vertices at a time, so the (H(H+1)/2, N) array is never written; numpy's path forms
-    it and calls :func:`_packed_schur_solve`. ``coef``: :func:`_gram_coef` of ``W`` when
-    already computed (for several parts of the vertices).
+    it and calls :func:`_packed_schur_solve`. ``coef``: the pair ``(coef, F)`` that
+    :func:`_gram_coef` returns for ``W``, when already computed (for several parts of the
+    vertices; the numpy path does not use it).
     """
     if constants is None:
         constants = flat_constants(vb, Y)

@@ -27,8 +27,9 @@ from .bilinear import FlatConstants, _gram_coef, _gram_schur_solve, _handles_fro
 
 #: the parts of a large enough vertex set (the cores of the machines this is tuned on)
 PARTS = 2
-#: fewer values of the deformed positions than this per part (vertices x 3P): one part
-MIN_PART_ENTRIES = 500_000
+#: fewer values of the deformed positions than this per part (vertices x columns, the
+#: columns being 3P or the principal coordinates worked on): one part (see TUNING.md)
+MIN_PART_ENTRIES = 650_000
 #: fewer vertices than this per part: one part
 MIN_PART_VERTICES = 500
 
@@ -37,7 +38,7 @@ _pool_lock = threading.Lock()
 
 
 def part_count(N, columns):
-    """The parts :class:`FlatData` splits ``N`` vertices with ``columns`` (3P) values each into.
+    """The parts :class:`FlatData` splits ``N`` vertices with ``columns`` values each into.
 
     Parameters
     ----------
@@ -59,16 +60,32 @@ def _kernels():
     return kernels.available()
 
 
-def _one_kernel_thread():
-    """A worker's start: its calls of the compiled kernels run on one OpenMP thread."""
+def _kernel_threads():
+    """The OpenMP threads of the compiled kernels in this thread: ``hsis_threads()``, or
+    without the library (numpy's fallback) ``OMP_NUM_THREADS`` or the cores."""
+    from .threads import _CORES
+
     lib = _kernels()
     if lib is not None:
-        lib.hsis_set_threads(1)
+        return int(lib.hsis_threads())
+    try:
+        return max(1, int(os.environ.get("OMP_NUM_THREADS", "").split(",")[0]))
+    except ValueError:
+        return _CORES
 
 
-def _reset_pool():  # a forked child has none of the parent's threads
-    global _pool
+def _worker_start(threads):
+    """A worker's start: its calls of the compiled kernels run on ``threads`` OpenMP
+    threads (the caller's count shared among the workers)."""
+    lib = _kernels()
+    if lib is not None:
+        lib.hsis_set_threads(threads)
+
+
+def _reset_pool():  # a forked child has none of the parent's threads (nor its lock's owner)
+    global _pool, _pool_lock
     _pool = None
+    _pool_lock = threading.Lock()
 
 
 os.register_at_fork(after_in_child=_reset_pool)
@@ -79,17 +96,19 @@ def _executor():
     with _pool_lock:
         if _pool is None:
             _pool = ThreadPoolExecutor(PARTS, thread_name_prefix="hsis-flat",
-                                       initializer=_one_kernel_thread)
+                                       initializer=_worker_start,
+                                       initargs=(max(1, _kernel_threads() // PARTS),))
         return _pool
 
 
 def workers(parts):
-    """The threads ``parts`` parts run on: one per core the kernels and BLAS may use.
+    """The threads ``parts`` parts run on: at most :data:`PARTS`, one per core.
 
     One when there is one part, when the compiled kernels run on one
-    OpenMP thread (``OMP_NUM_THREADS=1``) or when numpy's BLAS runs on
-    more than one (outside :func:`hsis_nlp.threads.limited_threads`: the
-    parts' products would oversubscribe the cores).
+    OpenMP thread (``OMP_NUM_THREADS=1``, or a compiler without OpenMP) or
+    when numpy's BLAS runs on more than one (outside
+    :func:`hsis_nlp.threads.limited_threads`: the parts' products would
+    oversubscribe the cores).
 
     Parameters
     ----------
@@ -103,11 +122,9 @@ def workers(parts):
         return 1
     from .threads import _CORES, _blas_controllers
 
-    lib = _kernels()
-    n = int(lib.hsis_threads()) if lib is not None else _CORES
     if any(c.get_num_threads() > 1 for c in _blas_controllers()):
         return 1
-    return max(1, min(parts, n, _CORES))
+    return max(1, min(parts, PARTS, _kernel_threads(), _CORES))
 
 
 class FlatData:

@@ -33,7 +33,7 @@ import scipy.sparse.linalg
 from scipy.linalg.blas import dsymv, dsyrk
 
 from .errors import HsisError
-from .threads import blas_threads
+from .threads import _blas_controllers, blas_threads
 
 #: methods of :func:`principal_directions`
 METHODS = ("auto", "covariance", "gram", "svd")
@@ -46,9 +46,10 @@ LANCZOS_MIN_RATIO = 4
 #: bytes of the centred block (rows or columns of X) formed at a time
 BLOCK_BYTES = 32 * 2 ** 20
 
-#: BLAS threads (at most one per core) for a Gram matrix of at least THREADED_MIN_WORK
-#: multiply-adds (N D min(N, D)): one large product and its eigenpairs, with no compiled
-#: OpenMP loop beside them (see TUNING.md); smaller ones keep the caller's thread count
+#: BLAS threads (at least these, at most one per core, never fewer than the caller's) for a
+#: Gram matrix of at least THREADED_MIN_WORK multiply-adds (N D min(N, D)): one large
+#: product and its eigenpairs, with no compiled OpenMP loop beside them (see TUNING.md);
+#: smaller ones keep the caller's thread count
 THREADS, THREADED_MIN_WORK = 2, 1e10
 
 
@@ -148,7 +149,9 @@ def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
         _, _, vt = np.linalg.svd((x - mean) * sw[:, None], full_matrices=False)
         return mean, _fixed_signs(vt[:k].T)
     large = float(N) * D * min(N, D) >= THREADED_MIN_WORK
-    with blas_threads(THREADS) if large else contextlib.nullcontext():
+    if large:  # at least THREADS (never fewer than the caller runs)
+        n = max([THREADS] + [c.get_num_threads() for c in _blas_controllers()])
+    with blas_threads(n) if large else contextlib.nullcontext():
         return mean, _directions(x, mean, sw, k, method, block_bytes)
 
 

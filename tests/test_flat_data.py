@@ -67,17 +67,23 @@ def test_threads_give_the_same_bits_as_one_thread():
         assert all(np.array_equal(a, b) for a, b in zip(r1 + e1, r2 + e2))
         (S1, K1), (S2, K2) = serial.normal_terms(r1), threaded.normal_terms(r2)
         assert np.array_equal(S1, S2) and np.array_equal(K1, K2)
-    # the workers' kernels run on one OpenMP thread each; the caller's count is untouched
+    # the workers' kernels share the caller's OpenMP threads; the caller's count is untouched
     if lib is not None:
         assert lib.hsis_threads() == before
+        per_worker = flat_data._executor().submit(lib.hsis_threads).result()
+        assert per_worker == max(1, before // flat_data.PARTS)
 
 
-def test_workers_stay_one_where_blas_has_threads_of_its_own():
-    vb, Y, _ = _data()
+def test_workers_stay_one_where_blas_has_threads_of_its_own(monkeypatch):
+    from hsis_nlp.threads import _CORES
+
     with limited_threads(2):
         assert flat_data.workers(2) == 1
     with limited_threads(1):
-        assert 1 <= flat_data.workers(2) <= 2
+        assert flat_data.workers(2) == min(2, flat_data._kernel_threads(), _CORES)
+        assert flat_data.workers(5) == flat_data.workers(2)  # at most PARTS
+        monkeypatch.setattr(flat_data, "_kernel_threads", lambda: 1)  # OMP_NUM_THREADS=1
+        assert flat_data.workers(2) == 1
     assert flat_data.workers(1) == 1
 
 

@@ -144,5 +144,11 @@ def test_a_large_gram_matrix_on_two_blas_threads_gives_the_same_directions(stage
         after = max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
     assert seen == [min(pdir.THREADS, len(os.sched_getaffinity(0)))]
     assert after == 1  # the caller's count restored
+    # a caller with more threads than THREADS keeps them (never lowered)
+    monkeypatch.setattr(pdir, "THREADS", 1)
+    with limited_threads(2):
+        seen.clear()
+        pdir.principal_directions(x, 5, weights=w, method=method)
+    assert seen == [min(2, len(os.sched_getaffinity(0)))]
     assert np.array_equal(mean1, mean2)
     np.testing.assert_allclose(V2, V1, atol=1e-10)

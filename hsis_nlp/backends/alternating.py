@@ -60,10 +60,10 @@ def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=
     """ALS sweeps from ``W`` on the vertices ``vb``, ``Y``; the best point and why it stopped.
 
     ``constants`` is :func:`~hsis_nlp.bilinear.flat_constants` of ``vb``, ``Y``
-    (computed when omitted). The coefficients ``[1, z_i]`` stay as rows
-    (H, N), the layout both half-steps use, in the vertex parts of
-    :class:`~hsis_nlp.flat_data.FlatData` (side by side on large data). On
-    principal coordinates
+    (computed when omitted). The coefficients stay as rows ``[1, z_i, 1]``
+    (H+1, N_j), the layout both half-steps use, one array for each vertex
+    part of :class:`~hsis_nlp.flat_data.FlatData` (side by side on large
+    data). On principal coordinates
     (:func:`~hsis_nlp.bilinear.principal_coordinates`), ``tail`` is added to
     every energy and ``size`` is the full data's number of values; the
     sweeps stop (ITERATION_LIMIT) once the energy is at most ``floor``.
