@@ -27,8 +27,11 @@ PROBLEMS = ROOT / "problems"
 GRACE = 5.0
 
 DRIVER = r"""
-import importlib, sys
+import importlib, os, sys
 import hsis_nlp.backends as B
+if os.environ.get("HSIS_TEST_FLAT_PARTS"):  # every flat in two parts, on the thread pool
+    import hsis_nlp.flat_data as fd
+    fd.MIN_PART_ENTRIES = fd.MIN_PART_VERTICES = 1
 for name, mod in B.BACKENDS.items():
     m = importlib.import_module(mod)
     def wrap(*a, _orig=m.solve, _name=name, **k):
@@ -51,9 +54,9 @@ def _default_sigint():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def _interrupt(argv, backend, sig=signal.SIGINT, wait=1.0, cwd=None):
+def _interrupt(argv, backend, sig=signal.SIGINT, wait=1.0, cwd=None, env=None):
     """Run hsis ``argv``, send ``sig`` ``wait`` s after ``backend`` starts; (code, stderr, delay)."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
     # a job started in the background of a non-interactive shell (as CI may start the suite)
     # inherits SIGINT ignored, and so would hsis: give it the disposition a terminal gives
     proc = subprocess.Popen([sys.executable, "-c", DRIVER, *argv], stdout=subprocess.PIPE,
@@ -142,15 +145,19 @@ def noisy_animation(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("parts", [False, True], ids=["one part", "parts on threads"])
 @pytest.mark.parametrize("solver", ["alternating", "varpro"])
 def test_sigint_during_the_structured_flat_in_hsis_skin(animation, noisy_animation, tmp_path,
-                                                         solver):
+                                                         solver, parts):
+    # parts: the flat's vertices split as on long or large animations (hsis_nlp.flat_data),
+    # SIGINT arriving while the main thread waits on the pool's workers
     out = tmp_path / "out"
     paths, wait = (animation, 1.0) if solver == "alternating" else (noisy_animation, 0.5)
     code, err, delay = _interrupt(
         _skin_argv(paths, out, "-H", "8" if solver == "varpro" else "5", "--flat-solver", solver,
                    "--flat-option", "max_iter=100000000", "--flat-option", "tol=0",
-                   "--flat-option", "max_time=1e9"), solver, wait=wait)
+                   "--flat-option", "max_time=1e9"), solver, wait=wait,
+        env={"HSIS_TEST_FLAT_PARTS": "1"} if parts else None)
     _assert_interrupted(code, err, delay)
     assert not out.exists()
 
