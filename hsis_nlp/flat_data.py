@@ -6,8 +6,9 @@ linear part of the Gram matrices ``F^T Y^T`` (4H, N), with the compiled
 batched solve of each vertex's coordinates, then the ALS normal matrix
 ``S = K K^T`` and ``K Y`` (4H, 3P). Each is a column block or a sum over
 the vertices, so the vertices are split into contiguous parts and each
-part's share is computed on its own thread (numpy's BLAS and the ctypes
-kernel release the GIL; each worker's kernel runs on one OpenMP thread),
+part's share is computed on its own thread of the package's pool
+(:func:`hsis_nlp.threads.side_by_side`: numpy's BLAS and the ctypes kernel
+release the GIL; the workers' kernels share the caller's OpenMP threads),
 the sums added in part order.
 
 The number of parts depends on the data's size alone (:func:`part_count`),
@@ -16,12 +17,9 @@ and only its speed depends on the machine. Small data stays in one part:
 there the thread hand-offs cost what the parallel products save (TUNING.md).
 """
 
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 
+from . import threads
 from .bilinear import FlatConstants, _gram_coef, _gram_schur_solve, _handles_from_normal, \
     _in_orthonormal_gauge, flat_constants
 
@@ -32,9 +30,6 @@ PARTS = 2
 MIN_PART_ENTRIES = 650_000
 #: fewer vertices than this per part: one part
 MIN_PART_VERTICES = 500
-
-_pool = None
-_pool_lock = threading.Lock()
 
 
 def part_count(N, columns):
@@ -52,79 +47,6 @@ def part_count(N, columns):
     """
     big = N * columns >= PARTS * MIN_PART_ENTRIES and N >= PARTS * MIN_PART_VERTICES
     return PARTS if big else 1
-
-
-def _kernels():
-    from .stages import kernels
-
-    return kernels.available()
-
-
-def _kernel_threads():
-    """The OpenMP threads of the compiled kernels in this thread: ``hsis_threads()``, or
-    without the library (numpy's fallback) ``OMP_NUM_THREADS`` or the cores."""
-    from .threads import _CORES
-
-    lib = _kernels()
-    if lib is not None:
-        return int(lib.hsis_threads())
-    try:
-        return max(1, int(os.environ.get("OMP_NUM_THREADS", "").split(",")[0]))
-    except ValueError:
-        return _CORES
-
-
-def _worker_start(threads):
-    """A worker's start: its calls of the compiled kernels run on ``threads`` OpenMP
-    threads (the caller's count shared among the workers)."""
-    lib = _kernels()
-    if lib is not None:
-        lib.hsis_set_threads(threads)
-
-
-def _reset_pool():  # a forked child has none of the parent's threads (nor its lock's owner)
-    global _pool, _pool_lock
-    _pool = None
-    _pool_lock = threading.Lock()
-
-
-os.register_at_fork(after_in_child=_reset_pool)
-
-
-def _executor():
-    global _pool
-    with _pool_lock:
-        if _pool is None:
-            _pool = ThreadPoolExecutor(PARTS, thread_name_prefix="hsis-flat",
-                                       initializer=_worker_start,
-                                       initargs=(max(1, _kernel_threads() // PARTS),))
-        return _pool
-
-
-def workers(parts):
-    """The threads ``parts`` parts run on: at most :data:`PARTS`, one per core.
-
-    One when there is one part, when the compiled kernels run on one
-    OpenMP thread (``OMP_NUM_THREADS=1``, or a compiler without OpenMP) or
-    when numpy's BLAS runs on more than one (outside
-    :func:`hsis_nlp.threads.limited_threads`: the parts' products would
-    oversubscribe the cores).
-
-    Parameters
-    ----------
-    parts : int
-
-    Returns
-    -------
-    int
-    """
-    if parts < 2:
-        return 1
-    from .threads import _CORES, _blas_controllers
-
-    if any(c.get_num_threads() > 1 for c in _blas_controllers()):
-        return 1
-    return max(1, min(parts, PARTS, _kernel_threads(), _CORES))
 
 
 class FlatData:
@@ -146,7 +68,7 @@ class FlatData:
     parts : list of (vb_j, Y_j, cst_j)
         Contiguous row blocks (views of ``vb`` and ``Y``) and their constants.
     workers : int
-        Threads the parts run on (:func:`workers`).
+        Threads the parts run on (:func:`hsis_nlp.threads.pool_threads`).
     """
 
     def __init__(self, vb, Y, constants=None, parts=None):
@@ -162,7 +84,7 @@ class FlatData:
                 np.ascontiguousarray(self.cst.vbT[:, a:b]),
                 np.ascontiguousarray(self.cst.vvT[:, a:b]), self.cst.yy[a:b]))
                 for a, b in zip(cuts[:-1], cuts[1:])]
-        self.workers = workers(len(self.parts))
+        self.workers = threads.pool_threads(len(self.parts))
 
     @property
     def N(self):
@@ -171,10 +93,7 @@ class FlatData:
 
     def _run(self, fn, jobs):
         """``[fn(*job) for job in jobs]`` (one job a part), side by side on the workers."""
-        if self.workers < 2:
-            return [fn(*job) for job in jobs]
-        futures = [_executor().submit(fn, *job) for job in jobs]
-        return [f.result() for f in futures]
+        return threads.side_by_side(fn, jobs, self.workers)
 
     def solve(self, W, ridge):
         """Each part's rows ``[1, z, 1]`` and energies on the flat ``W`` (12P, H).

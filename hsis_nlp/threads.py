@@ -1,4 +1,4 @@
-"""A context that limits the BLAS threads of numpy and of CasADi's own OpenBLAS.
+"""The package's threads: BLAS thread limits, and a pool for independent jobs.
 
 The products in this package are small and many: on a machine of two
 shared cores one BLAS thread is much faster than OpenBLAS's default
@@ -6,13 +6,21 @@ shared cores one BLAS thread is much faster than OpenBLAS's default
 second thread spins on the other core (system time, not wall time, see
 TUNING.md). threadpoolctl sees numpy's OpenBLAS but not CasADi's (its file
 name has another prefix), so that one is set through its own
-``openblas_set_num_threads``.
+``openblas_set_num_threads`` (:func:`limited_threads`). One large product
+may have more (:func:`blas_threads`).
+
+Large work that splits into independent jobs (the flat's vertex parts,
+:mod:`hsis_nlp.flat_data`; Stage 1's vertex blocks) runs them side by side
+on a pool of :data:`POOL_THREADS` threads instead (:func:`side_by_side`),
+each on one BLAS thread.
 """
 
 import contextlib
 import ctypes
 import glob
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 
 def _casadi_openblas():
@@ -107,3 +115,112 @@ def blas_threads(n):
     finally:
         for c, b in zip(libs, before):
             c.set_num_threads(b)
+
+
+#: threads of the package's pool (:func:`side_by_side`): the cores of the machines this is
+#: tuned on
+POOL_THREADS = 2
+_pool = None
+_pool_lock = threading.Lock()
+
+
+def _kernels():
+    """The compiled kernels if loaded already (None otherwise: this never builds them)."""
+    from .stages import kernels
+
+    return kernels.loaded()
+
+
+def _kernel_threads():
+    """The OpenMP threads of the compiled kernels in this thread: ``hsis_threads()``, or
+    before they are loaded (or without them) ``OMP_NUM_THREADS`` or the cores."""
+    lib = _kernels()
+    if lib is not None:
+        return int(lib.hsis_threads())
+    try:
+        return max(1, int(os.environ.get("OMP_NUM_THREADS", "").split(",")[0]))
+    except ValueError:
+        return _CORES
+
+
+_worker = threading.local()
+
+
+def _in_worker(kernel_threads, fn, args):
+    """``fn(*args)`` in a pool thread whose compiled kernels run on ``kernel_threads`` OpenMP
+    threads (set once per thread, when the kernels are loaded)."""
+    lib = _kernels()
+    if lib is not None and getattr(_worker, "threads", None) != (lib, kernel_threads):
+        lib.hsis_set_threads(kernel_threads)
+        _worker.threads = (lib, kernel_threads)
+    return fn(*args)
+
+
+def _reset_pool():  # a forked child has none of the parent's threads (nor its lock's owner)
+    global _pool, _pool_lock
+    _pool = None
+    _pool_lock = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_reset_pool)
+
+
+def _executor():
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(POOL_THREADS, thread_name_prefix="hsis")
+        return _pool
+
+
+def pool_threads(jobs):
+    """The threads ``jobs`` independent jobs run on (:func:`side_by_side`): at most
+    :data:`POOL_THREADS`, one per core.
+
+    One when there is one job, when the compiled kernels run on one OpenMP
+    thread (``OMP_NUM_THREADS=1``, or a compiler without OpenMP) or when
+    numpy's BLAS runs on more than one (outside :func:`limited_threads`: the
+    jobs' products would oversubscribe the cores).
+
+    Parameters
+    ----------
+    jobs : int
+
+    Returns
+    -------
+    int
+    """
+    if jobs < 2:
+        return 1
+    if any(c.get_num_threads() > 1 for c in _blas_controllers()):
+        return 1
+    return max(1, min(jobs, POOL_THREADS, _kernel_threads(), _CORES))
+
+
+def side_by_side(fn, jobs, threads):
+    """``[fn(*job) for job in jobs]``, on the package's pool when ``threads`` >= 2.
+
+    For jobs that spend their time in code that releases the GIL (numpy's
+    BLAS and LAPACK, the ctypes kernels: in each worker they run on the
+    caller's OpenMP threads divided among the ``threads``). A job's exception
+    is raised here; Ctrl-C interrupts the wait (the jobs already running
+    finish in the background).
+
+    Parameters
+    ----------
+    fn : callable
+    jobs : list of tuple
+        The arguments of each call.
+    threads : int
+        :func:`pool_threads` of ``len(jobs)`` (1: one after the other, here).
+
+    Returns
+    -------
+    list
+        The results in the order of ``jobs``.
+    """
+    if threads < 2:
+        return [fn(*job) for job in jobs]
+    per = max(1, _kernel_threads() // threads)  # the caller's OpenMP threads, shared
+    futures = [_executor().submit(_in_worker, per, fn, job) for job in jobs]
+    return [f.result() for f in futures]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hsis_nlp import flat_data, solve
+from hsis_nlp import flat_data, solve, threads
 from hsis_nlp.bilinear import _flat_solve, flat_constants, handles_given_coefficients
 from hsis_nlp.flat_data import FlatData, part_count
 from hsis_nlp.threads import limited_threads
@@ -70,21 +70,8 @@ def test_threads_give_the_same_bits_as_one_thread():
     # the workers' kernels share the caller's OpenMP threads; the caller's count is untouched
     if lib is not None:
         assert lib.hsis_threads() == before
-        per_worker = flat_data._executor().submit(lib.hsis_threads).result()
-        assert per_worker == max(1, before // flat_data.PARTS)
-
-
-def test_workers_stay_one_where_blas_has_threads_of_its_own(monkeypatch):
-    from hsis_nlp.threads import _CORES
-
-    with limited_threads(2):
-        assert flat_data.workers(2) == 1
-    with limited_threads(1):
-        assert flat_data.workers(2) == min(2, flat_data._kernel_threads(), _CORES)
-        assert flat_data.workers(5) == flat_data.workers(2)  # at most PARTS
-        monkeypatch.setattr(flat_data, "_kernel_threads", lambda: 1)  # OMP_NUM_THREADS=1
-        assert flat_data.workers(2) == 1
-    assert flat_data.workers(1) == 1
+        per_worker = threads.side_by_side(lib.hsis_threads, [(), (), ()], 2)
+        assert per_worker == [max(1, before // 2)] * 3
 
 
 @pytest.mark.parametrize("solver, opts", [
@@ -111,9 +98,9 @@ def test_flat_back_ends_on_parts(monkeypatch, solver, opts):
         monkeypatch.setattr(flat_data, "MIN_PART_ENTRIES", 1)
         monkeypatch.setattr(flat_data, "MIN_PART_VERTICES", 1)
         assert part_count(N, 18) == 2
-        monkeypatch.setattr(flat_data, "workers", lambda parts: 1)
+        monkeypatch.setattr(threads, "pool_threads", lambda jobs: 1)
         serial = solve(problem, solver, opts)
-        monkeypatch.setattr(flat_data, "workers", lambda parts: min(parts, 2))
+        monkeypatch.setattr(threads, "pool_threads", lambda jobs: min(jobs, 2))
         threaded = solve(problem, solver, opts)
     assert np.array_equal(serial.x, threaded.x) and serial.objective == threaded.objective
     assert serial.iterations == threaded.iterations

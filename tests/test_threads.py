@@ -1,5 +1,6 @@
 """limited_threads: numpy's and CasADi's BLAS limited inside the block, restored after."""
 
+import pytest
 from threadpoolctl import threadpool_info
 
 from hsis_nlp.threads import _casadi_openblas, limited_threads
@@ -59,3 +60,31 @@ def test_blas_threads_sets_the_count_inside_a_limited_block_and_restores_it():
         except KeyboardInterrupt:
             pass
         assert all(n == 1 for n in _numpy_blas_threads())
+
+
+def test_pool_threads_stay_one_where_blas_has_threads_of_its_own(monkeypatch):
+    from hsis_nlp import threads
+    from hsis_nlp.threads import _CORES, limited_threads
+
+    with limited_threads(2):
+        assert threads.pool_threads(2) == 1
+    with limited_threads(1):
+        assert threads.pool_threads(2) == min(2, threads._kernel_threads(), _CORES)
+        assert threads.pool_threads(5) == threads.pool_threads(2)  # at most POOL_THREADS
+        monkeypatch.setattr(threads, "_kernel_threads", lambda: 1)  # OMP_NUM_THREADS=1
+        assert threads.pool_threads(2) == 1
+    assert threads.pool_threads(1) == 1
+
+
+def test_side_by_side_keeps_the_order_and_raises_a_jobs_error():
+    from hsis_nlp.threads import side_by_side
+
+    def job(i):
+        if i == 3:
+            raise ValueError("job 3")
+        return i * i
+
+    assert side_by_side(job, [(i,) for i in range(3)], 2) == [0, 1, 4]
+    assert side_by_side(job, [(i,) for i in range(3)], 1) == [0, 1, 4]
+    with pytest.raises(ValueError, match="job 3"):
+        side_by_side(job, [(i,) for i in range(5)], 2)

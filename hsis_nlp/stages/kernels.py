@@ -201,6 +201,16 @@ def load():
                       + " (set HSIS_CC to a working C compiler, HSIS_CACHE to a writable folder)")
 
 
+def loaded():
+    """The kernel library if this process has loaded it already, else None (never builds).
+
+    Returns
+    -------
+    ctypes.CDLL or None
+    """
+    return _library
+
+
 def available():
     """The kernel library, or None when it cannot be built (no C compiler, or it fails):
     for callers with a numpy fallback. A failure is not retried in this process.

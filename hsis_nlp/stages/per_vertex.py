@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..bilinear import vertex_blocks
+from ..bilinear import BLOCK_BYTES, vertex_blocks
+from ..threads import pool_threads, side_by_side
 
 
 @dataclass
@@ -171,8 +172,16 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
             # (P, k, 3), a few poses at a time: the face arrays of all poses at once
             # were the peak of the stage (several (P, F, 3) arrays)
             n1 = np.empty((P, planar.size, 3))
-            for b in vertex_blocks(P, 8 * 3 * 12 * faces.shape[0]):
+
+            def normals_block(b):
                 n1[b] = vertex_normals(poses[b], faces)[:, planar]
+
+            per_pose_bytes = 8 * 3 * 12 * faces.shape[0]
+            blocks = vertex_blocks(P, per_pose_bytes)
+            n_threads = pool_threads(len(blocks))  # side by side, smaller: as the solves below
+            if n_threads > 1:
+                blocks = vertex_blocks(P, per_pose_bytes, BLOCK_BYTES // n_threads)
+            side_by_side(normals_block, [(b,) for b in blocks], n_threads)
             vq = homogeneous(rest[planar] + rad[:, None] * n0)
             yq = stacked_positions(poses[:, planar] + rad[None, :, None] * n1)
             G[planar] += vq[:, :, None] * vq[:, None, :]
@@ -199,14 +208,23 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
         yy[planar] += (yq ** 2).sum(axis=1)
     x = np.empty((N, 12 * P))
     res = np.empty(N)
-    # a block of vertices at a time (the same per-vertex products): only R and x are
-    # (N, 12P) arrays
-    for b in vertex_blocks(N, 8 * 4 * 12 * P):
+
+    def solve_block(b):
         Sb = S[b]
         T = Sb.transpose(0, 2, 1) @ np.linalg.solve(Gc[b] + reg[b], Sb @ R[b])  # (n, 4, 3P)
         x[b] = T.transpose(0, 2, 1).reshape(-1, 12 * P)
         res[b] = (yy[b] - 2 * np.einsum("nck,nck->n", T, R[b])
                   + np.einsum("nck,ncd,ndk->n", T, G[b], T))
+
+    # a block of vertices at a time (the same per-vertex products): only R and x are
+    # (N, 12P) arrays; several blocks side by side on the package's threads, each of them
+    # smaller by as much (the same peak; each vertex's values do not depend on its block)
+    per_vertex_bytes = 8 * 4 * 12 * P
+    blocks = vertex_blocks(N, per_vertex_bytes)
+    n_threads = pool_threads(len(blocks))
+    if n_threads > 1:
+        blocks = vertex_blocks(N, per_vertex_bytes, BLOCK_BYTES // n_threads)
+    side_by_side(solve_block, [(b,) for b in blocks], n_threads)
     del R
     cnt = np.asarray(A.sum(axis=1)).ravel()
     residual = np.sqrt(np.maximum(res, 0.0) / (cnt * 3 * P))
