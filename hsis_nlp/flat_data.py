@@ -20,8 +20,8 @@ there the thread hand-offs cost what the parallel products save (TUNING.md).
 import numpy as np
 
 from . import threads
-from .bilinear import FlatConstants, _gram_coef, _gram_schur_solve, _handles_from_normal, \
-    _in_orthonormal_gauge, flat_constants
+from .bilinear import FlatConstants, _compiled_kernels, _gram_coef, _gram_schur_solve, \
+    _handles_from_normal, _in_orthonormal_gauge, flat_constants
 
 #: the parts of a large enough vertex set (the cores of the machines this is tuned on)
 PARTS = 2
@@ -84,6 +84,8 @@ class FlatData:
                 np.ascontiguousarray(self.cst.vbT[:, a:b]),
                 np.ascontiguousarray(self.cst.vvT[:, a:b]), self.cst.yy[a:b]))
                 for a, b in zip(cuts[:-1], cuts[1:])]
+        if len(self.parts) > 1:  # loaded here, not first in a worker (see threads)
+            _compiled_kernels()
         self.workers = threads.pool_threads(len(self.parts))
 
     @property

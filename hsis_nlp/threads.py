@@ -198,13 +198,15 @@ def pool_threads(jobs):
 
 
 def side_by_side(fn, jobs, threads):
-    """``[fn(*job) for job in jobs]``, on the package's pool when ``threads`` >= 2.
+    """``[fn(*job) for job in jobs]``, on at most ``threads`` threads of the package's pool.
 
     For jobs that spend their time in code that releases the GIL (numpy's
     BLAS and LAPACK, the ctypes kernels: in each worker they run on the
-    caller's OpenMP threads divided among the ``threads``). A job's exception
-    is raised here; Ctrl-C interrupts the wait (the jobs already running
-    finish in the background).
+    caller's OpenMP threads divided among the ``threads``). Each of
+    ``threads`` workers takes the next job until none is left. A job's
+    exception is raised here, and Ctrl-C interrupts the wait: either way no
+    worker starts another job (those running finish). Called from a pool
+    thread, the jobs run there, one after the other.
 
     Parameters
     ----------
@@ -219,8 +221,35 @@ def side_by_side(fn, jobs, threads):
     list
         The results in the order of ``jobs``.
     """
-    if threads < 2:
+    jobs = list(jobs)
+    threads = min(int(threads), len(jobs), POOL_THREADS)
+    if threads < 2 or getattr(_worker, "in_pool", False):
         return [fn(*job) for job in jobs]
     per = max(1, _kernel_threads() // threads)  # the caller's OpenMP threads, shared
-    futures = [_executor().submit(_in_worker, per, fn, job) for job in jobs]
-    return [f.result() for f in futures]
+    results = [None] * len(jobs)
+    order = iter(range(len(jobs)))
+    lock, stop = threading.Lock(), threading.Event()
+
+    def drain():
+        _worker.in_pool = True
+        try:
+            while not stop.is_set():
+                with lock:
+                    i = next(order, None)
+                if i is None:
+                    return
+                results[i] = _in_worker(per, fn, jobs[i])
+        except BaseException:
+            stop.set()
+            raise
+        finally:
+            _worker.in_pool = False
+
+    futures = [_executor().submit(drain) for _ in range(threads)]
+    try:
+        for f in futures:
+            f.result()
+    except BaseException:
+        stop.set()
+        raise
+    return results

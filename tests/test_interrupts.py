@@ -29,9 +29,10 @@ GRACE = 5.0
 DRIVER = r"""
 import importlib, os, sys
 import hsis_nlp.backends as B
-if os.environ.get("HSIS_TEST_FLAT_PARTS"):  # every flat in two parts, on the thread pool
-    import hsis_nlp.flat_data as fd
+if os.environ.get("HSIS_TEST_FLAT_PARTS"):  # every flat in two parts, on two pool threads
+    import hsis_nlp.flat_data as fd, hsis_nlp.threads as th
     fd.MIN_PART_ENTRIES = fd.MIN_PART_VERTICES = 1
+    th.pool_threads = lambda jobs: min(jobs, 2)
 for name, mod in B.BACKENDS.items():
     m = importlib.import_module(mod)
     def wrap(*a, _orig=m.solve, _name=name, **k):

@@ -369,6 +369,35 @@ def test_per_vertex_transforms_by_blocks_are_the_same_arithmetic(monkeypatch):
     np.testing.assert_array_equal(blocks.residual, whole.residual)
 
 
+def test_per_vertex_blocks_side_by_side_give_the_same_values(monkeypatch):
+    from hsis_nlp import bilinear, threads
+    from hsis_nlp.threads import limited_threads
+
+    anim = make_animation(n_handles=4, n_poses=5, shape="creature", resolution=12, seed=3,
+                          noise=1e-3)
+    adj = one_ring(anim.faces, anim.rest.shape[0])
+    whole = per_vertex_transforms(anim.rest, anim.poses, adj, faces=anim.faces)
+    calls = []
+    real = threads.side_by_side
+
+    def spy(fn, jobs, n):
+        calls.append((fn.__name__, len(jobs), n))
+        return real(fn, jobs, n)
+
+    P = anim.poses.shape[0]
+    monkeypatch.setattr(bilinear, "BLOCK_BYTES", 8 * 4 * 12 * P * 64)  # 64 vertices a block
+    monkeypatch.setattr(threads, "side_by_side", spy)
+    monkeypatch.setattr(threads, "pool_threads", lambda jobs: min(jobs, 2))
+    with limited_threads(1):
+        parallel = per_vertex_transforms(anim.rest, anim.poses, adj, faces=anim.faces)
+    np.testing.assert_array_equal(parallel.x, whole.x)
+    np.testing.assert_array_equal(parallel.residual, whole.residual)
+    solves = [c for c in calls if c[0] == "solve_block"]
+    N = anim.rest.shape[0]
+    assert solves == [("solve_block", -(-N // 32), 2)]  # blocks of half the size, 2 threads
+    assert any(c[0] == "normals_block" for c in calls)
+
+
 def test_batched_cholesky_solve_matches_lapack():
     from hsis_nlp.stages.weights import _batched_cholesky_solve
 

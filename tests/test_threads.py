@@ -76,15 +76,46 @@ def test_pool_threads_stay_one_where_blas_has_threads_of_its_own(monkeypatch):
     assert threads.pool_threads(1) == 1
 
 
-def test_side_by_side_keeps_the_order_and_raises_a_jobs_error():
+def test_side_by_side_keeps_the_order_and_runs_the_jobs_at_once():
+    import threading
+
     from hsis_nlp.threads import side_by_side
 
-    def job(i):
-        if i == 3:
-            raise ValueError("job 3")
-        return i * i
+    both = threading.Barrier(2, timeout=10)  # passes only when two jobs run at the same time
 
-    assert side_by_side(job, [(i,) for i in range(3)], 2) == [0, 1, 4]
-    assert side_by_side(job, [(i,) for i in range(3)], 1) == [0, 1, 4]
-    with pytest.raises(ValueError, match="job 3"):
-        side_by_side(job, [(i,) for i in range(5)], 2)
+    def job(i):
+        if i < 2:
+            both.wait()
+        return i * i, threading.current_thread().name
+
+    out = side_by_side(job, [(i,) for i in range(6)], 2)
+    assert [r for r, _ in out] == [0, 1, 4, 9, 16, 25]
+    assert all(name.startswith("hsis") for _, name in out)
+    assert side_by_side(lambda i: i + 1, [(i,) for i in range(3)], 1) == [1, 2, 3]
+
+
+def test_side_by_side_starts_no_job_after_an_error_and_nests_serially():
+    import threading
+    import time
+
+    from hsis_nlp.threads import side_by_side
+
+    ran = []
+
+    def job(i):
+        if i == 0:
+            raise ValueError("job 0")
+        time.sleep(0.02)
+        ran.append(i)
+
+    with pytest.raises(ValueError, match="job 0"):
+        side_by_side(job, [(i,) for i in range(50)], 2)
+    time.sleep(0.2)
+    assert len(ran) <= 2  # the other worker's job, and not the 48 after it
+
+    # inside a pool job another side_by_side runs in that thread (no deadlock on the pool)
+    def outer(i):
+        return side_by_side(lambda j: threading.current_thread().name, [(0,), (1,)], 2)
+
+    names = side_by_side(outer, [(0,), (1,)], 2)
+    assert all(len(set(n)) == 1 and n[0].startswith("hsis") for n in names)

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..bilinear import BLOCK_BYTES, vertex_blocks
-from ..threads import pool_threads, side_by_side
+from .. import bilinear, threads
+from ..bilinear import vertex_blocks
 
 
 @dataclass
@@ -104,6 +104,20 @@ def vertex_normals(positions, faces):
     return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
 
 
+def _blocks_side_by_side(n, per_item_bytes):
+    """Blocks of ``range(n)`` (:func:`~hsis_nlp.bilinear.vertex_blocks`) and the threads
+    to run them on: with several blocks, blocks smaller by the thread count, so that the
+    blocks in flight hold what one block held (one thread when an item alone is more)."""
+    blocks = vertex_blocks(n, per_item_bytes)
+    n_threads = threads.pool_threads(len(blocks))
+    budget = bilinear.BLOCK_BYTES // max(n_threads, 1)
+    if n_threads > 1 and per_item_bytes > budget:
+        n_threads = 1
+    if n_threads > 1:
+        blocks = vertex_blocks(n, per_item_bytes, max(budget, 1))
+    return blocks, n_threads
+
+
 def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-3,
                           planar_tol=0.1, ridge=1e-13):
     """Best affine transformation per vertex and pose over its one-ring.
@@ -176,12 +190,9 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
             def normals_block(b):
                 n1[b] = vertex_normals(poses[b], faces)[:, planar]
 
-            per_pose_bytes = 8 * 3 * 12 * faces.shape[0]
-            blocks = vertex_blocks(P, per_pose_bytes)
-            n_threads = pool_threads(len(blocks))  # side by side, smaller: as the solves below
-            if n_threads > 1:
-                blocks = vertex_blocks(P, per_pose_bytes, BLOCK_BYTES // n_threads)
-            side_by_side(normals_block, [(b,) for b in blocks], n_threads)
+            # side by side, smaller blocks: as the solves below
+            blocks, n_threads = _blocks_side_by_side(P, 8 * 3 * 12 * faces.shape[0])
+            threads.side_by_side(normals_block, [(b,) for b in blocks], n_threads)
             vq = homogeneous(rest[planar] + rad[:, None] * n0)
             yq = stacked_positions(poses[:, planar] + rad[None, :, None] * n1)
             G[planar] += vq[:, :, None] * vq[:, None, :]
@@ -219,12 +230,8 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
     # a block of vertices at a time (the same per-vertex products): only R and x are
     # (N, 12P) arrays; several blocks side by side on the package's threads, each of them
     # smaller by as much (the same peak; each vertex's values do not depend on its block)
-    per_vertex_bytes = 8 * 4 * 12 * P
-    blocks = vertex_blocks(N, per_vertex_bytes)
-    n_threads = pool_threads(len(blocks))
-    if n_threads > 1:
-        blocks = vertex_blocks(N, per_vertex_bytes, BLOCK_BYTES // n_threads)
-    side_by_side(solve_block, [(b,) for b in blocks], n_threads)
+    blocks, n_threads = _blocks_side_by_side(N, 8 * 4 * 12 * P)
+    threads.side_by_side(solve_block, [(b,) for b in blocks], n_threads)
     del R
     cnt = np.asarray(A.sum(axis=1)).ravel()
     residual = np.sqrt(np.maximum(res, 0.0) / (cnt * 3 * P))
