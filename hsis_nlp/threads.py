@@ -233,23 +233,27 @@ def side_by_side(fn, jobs, threads):
     def drain():
         _worker.in_pool = True
         try:
-            while not stop.is_set():
-                with lock:
-                    i = next(order, None)
+            while True:
+                with lock:  # the stop is read and set under the lock: no job after it
+                    i = None if stop.is_set() else next(order, None)
                 if i is None:
                     return
                 results[i] = _in_worker(per, fn, jobs[i])
         except BaseException:
-            stop.set()
+            with lock:
+                stop.set()
             raise
         finally:
             _worker.in_pool = False
 
-    futures = [_executor().submit(drain) for _ in range(threads)]
+    futures = []
     try:
+        for _ in range(threads):
+            futures.append(_executor().submit(drain))
         for f in futures:
             f.result()
     except BaseException:
-        stop.set()
+        with lock:
+            stop.set()
         raise
     return results

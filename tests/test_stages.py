@@ -395,7 +395,8 @@ def test_per_vertex_blocks_side_by_side_give_the_same_values(monkeypatch):
     solves = [c for c in calls if c[0] == "solve_block"]
     N = anim.rest.shape[0]
     assert solves == [("solve_block", -(-N // 32), 2)]  # blocks of half the size, 2 threads
-    assert any(c[0] == "normals_block" for c in calls)
+    # one pose's normals are more than half a block: one pose a block, on one thread
+    assert ("normals_block", P, 1) in calls
 
 
 def test_batched_cholesky_solve_matches_lapack():

@@ -117,5 +117,31 @@ def test_side_by_side_starts_no_job_after_an_error_and_nests_serially():
     def outer(i):
         return side_by_side(lambda j: threading.current_thread().name, [(0,), (1,)], 2)
 
-    names = side_by_side(outer, [(0,), (1,)], 2)
-    assert all(len(set(n)) == 1 and n[0].startswith("hsis") for n in names)
+    names = []
+    t = threading.Thread(target=lambda: names.extend(side_by_side(outer, [(0,), (1,)], 2)),
+                         daemon=True)
+    t.start()
+    t.join(timeout=30)
+    assert not t.is_alive(), "a nested side_by_side deadlocked the pool"
+    assert len(names) == 2 and all(len(set(n)) == 1 and n[0].startswith("hsis") for n in names)
+
+
+def test_ctrl_c_while_side_by_side_waits_starts_no_further_job():
+    import signal
+    import threading
+    import time
+
+    from hsis_nlp.threads import side_by_side
+
+    ran = []
+
+    def job(i):
+        if i == 0:  # Ctrl-C reaches the caller, waiting on the pool
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+        time.sleep(0.02)
+        ran.append(i)
+
+    with pytest.raises(KeyboardInterrupt):
+        side_by_side(job, [(i,) for i in range(50)], 2)
+    time.sleep(0.3)
+    assert len(ran) <= 3  # the jobs running when it came, and none of the others
