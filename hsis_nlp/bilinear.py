@@ -549,9 +549,19 @@ def flat_coordinates(W, vb, Y, ridge=1e-12, constants=None):
 
 def _handles_from_rows(CT, vbT, Y, ridge=1e-12):
     """:func:`handles_given_coefficients` from ``C^T`` (H, N) and ``vb^T`` (4, N)."""
-    H, N = CT.shape
-    KT = (vbT[:, None, :] * CT[None]).reshape(4 * H, N)
-    return _handles_from_normal(KT @ KT.T, KT @ Y, ridge)
+    return _handles_from_normal(*_normal_terms(_kron_rows(vbT, CT), Y), ridge)
+
+
+def _kron_rows(vbT, CT):
+    """``K`` (4H, N) whose column ``i`` is ``K_i = vbar_i (x) c_i``, from ``vb^T`` (4, N)
+    and ``C^T`` (H, N)."""
+    return (vbT[:, None, :] * CT[None]).reshape(4 * CT.shape[0], CT.shape[1])
+
+
+def _normal_terms(K, Y):
+    """The ALS normal matrix ``S = K K^T`` (4H, 4H) and ``K Y`` (4H, 3P) of ``K`` (4H, N)
+    (:func:`_kron_rows`) and ``Y`` (N, 3P)."""
+    return K @ K.T, K @ Y
 
 
 def _handles_from_normal(S, KY, ridge=1e-12):

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import threads
 from .bilinear import FlatConstants, _compiled_kernels, _gram_coef, _gram_schur_solve, \
-    _handles_from_normal, _in_orthonormal_gauge, flat_constants
+    _handles_from_normal, _in_orthonormal_gauge, _kron_rows, _normal_terms, flat_constants
 
 #: the parts of a large enough vertex set (the cores of the machines this is tuned on)
 PARTS = 2
@@ -154,6 +154,4 @@ class FlatData:
 def _normal_part(vbT, Y, rows):
     """One part's ``(K K^T, K Y)`` from ``vbT`` (4, N_j), ``Y`` (N_j, 3P) and its rows
     ``[1, z, 1]`` (H+1, N_j)."""
-    H = rows.shape[0] - 1
-    K = (vbT[:, None, :] * rows[:H][None]).reshape(4 * H, -1)
-    return K @ K.T, K @ Y
+    return _normal_terms(_kron_rows(vbT, rows[:-1]), Y)

@@ -64,7 +64,7 @@ import time
 import numpy as np
 
 from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _augmented_gram, _flat_solve, \
-    _gram_schur_solve, _packed_layout, _packed_schur_solve
+    _gram_schur_solve, _kron_rows, _normal_terms, _packed_layout, _packed_schur_solve
 from ..flat_data import FlatData
 from ..errors import SolverError
 from ..problem import BilinearLSQ
@@ -174,8 +174,8 @@ class _Point:
             if self.k:
                 self.Minv = Minv
             CT = np.concatenate([r[:H] for r in rows], axis=1)  # (H, N): rows [1, z]
-            self.K = (self.vbT[:, None, :] * CT[None]).reshape(4 * H, data.N)
-            self.S, KY = self.K @ self.K.T, self.K @ data.Y
+            self.K = _kron_rows(self.vbT, CT)
+            self.S, KY = _normal_terms(self.K, data.Y)
         else:  # each part's share side by side
             self.S, KY = data.normal_terms(rows)
         # sum_i r_i K_i^T = G S - Y^T K^T, r_i = G K_i - y_i, without the (3P, N) residuals
