@@ -621,8 +621,12 @@ def vertex_blocks(N, per_vertex_bytes, block_bytes=None):
 def reconstruct(W, C, vb):
     """``V_i W c_i`` for every vertex: (N, 3P) float array.
 
-    Formed a block of vertices at a time (:func:`vertex_blocks`): the same
-    products as one (N, 3P, H) array, without holding it.
+    .. math:: V_i W c_i = G (\\bar v_i \\otimes c_i), \\qquad
+              G_{r,\\,cH+h} = W_{4r+c,\\,h}
+
+    one product with the rows ``K_i = vbar_i (x) c_i`` (:func:`_kron_rows`), a
+    block of vertices at a time (:func:`vertex_blocks`); no per-vertex (3P, H)
+    matrix :func:`vertex_matrices` would form is held.
 
     Parameters
     ----------
@@ -631,10 +635,11 @@ def reconstruct(W, C, vb):
     vb : (N, 4) float array
     """
     N, H = C.shape
-    R = W.shape[0] // 4
-    out = np.empty((N, R))
-    for b in vertex_blocks(N, 8 * R * H):
-        out[b] = (vertex_matrices(W, vb[b]) @ C[b][..., None])[..., 0]
+    G = W.reshape(-1, 4 * H)  # (3P, 4H): G[r, c H + h] = W[4 r + c, h]
+    out = np.empty((N, G.shape[0]))
+    for b in vertex_blocks(N, 8 * 4 * H):
+        K = (vb[b][:, :, None] * C[b][:, None, :]).reshape(-1, 4 * H)
+        np.matmul(K, G.T, out=out[b])
     return out
 
 

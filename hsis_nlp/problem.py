@@ -337,7 +337,17 @@ class Problem:
         """
         x = self._check_x(x)
         if self.numeric_f is not None:
-            return float(self.numeric_f(x))
+            # the last two points' values are kept (a solver's start and end are evaluated
+            # again by the stage that reports them; a large flat's evaluation is a pass
+            # over all the data)
+            fn, key = self.numeric_f, x.tobytes()
+            kept = self.__dict__.setdefault("_numeric_f_values", [])
+            for kept_fn, kept_key, v in kept:
+                if kept_fn is fn and kept_key == key:
+                    return v
+            v = float(fn(x))
+            kept[:] = [*kept[-1:], (fn, key, v)]
+            return v
         f, _ = self._fg(x, self.p_value)
         return float(f)
 

@@ -196,6 +196,23 @@ def test_flat_coordinates_match_the_dense_solve(H):
     assert flat_energy(W, vb, Y, cst) == pytest.approx(e.sum(), rel=1e-14)
 
 
+@pytest.mark.parametrize("block_bytes", [None, 8 * 4 * 5 * 7])
+def test_reconstruct_is_each_vertex_matrix_times_its_coefficients(monkeypatch, block_bytes):
+    import hsis_nlp.bilinear as bl
+
+    rng = np.random.default_rng(11)
+    W, vb, _ = _problem(rng, N=53, P=4, H=5)
+    C = rng.standard_normal((53, 5))
+    if block_bytes:  # blocks of 7 vertices, the last one short
+        monkeypatch.setattr(bl, "BLOCK_BYTES", block_bytes)
+    rec = reconstruct(W, C, vb)
+    ref = np.einsum("nrh,nh->nr", vertex_matrices(W, vb), C)
+    np.testing.assert_allclose(rec, ref, rtol=1e-13, atol=1e-13)
+    # a column-major W is the same flat
+    np.testing.assert_allclose(reconstruct(np.asfortranarray(W), C, vb), ref, rtol=1e-13,
+                               atol=1e-13)
+
+
 def test_handles_from_rows_is_handles_given_coefficients():
     rng = np.random.default_rng(2)
     W, vb, Y = _problem(rng, H=4)

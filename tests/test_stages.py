@@ -290,6 +290,25 @@ def test_flat_numeric_objective_is_the_symbolic_one(anim):
     assert prob.constraint_violation(prob.x0) == 0.0
 
 
+def test_flat_numeric_objective_keeps_the_last_two_points_only(anim):
+    W0 = pca_flat(per_vertex_transforms(anim.rest, anim.poses, one_ring(anim.faces, len(anim.rest)),
+                                        faces=anim.faces).x, 4)
+    prob = closest_flat_problem(anim.rest, anim.poses, 4, W0)
+    calls = []
+    f = prob.numeric_f
+    prob.numeric_f = lambda x: calls.append(1) or f(x)
+    x1 = prob.x0 + 0.01
+    e0, e1 = prob.evaluate(prob.x0), prob.evaluate(x1)
+    assert (prob.evaluate(prob.x0), prob.evaluate(x1)) == (e0, e1) and len(calls) == 2
+    x2 = prob.x0 - 0.01
+    e2 = prob.evaluate(x2)
+    assert e2 != e0 and len(calls) == 3
+    assert prob.evaluate(prob.x0) == e0 and len(calls) == 4  # x0 was the oldest of three
+    # another objective is evaluated again, not read from what the first one gave
+    prob.numeric_f = lambda x: 2.0 * f(x)
+    assert prob.evaluate(prob.x0) == pytest.approx(2.0 * e0, rel=1e-15)
+
+
 def test_flat_symbolic_objective_is_built_only_when_asked(anim):
     W0 = pca_flat(per_vertex_transforms(anim.rest, anim.poses, one_ring(anim.faces, len(anim.rest)),
                                         faces=anim.faces).x, 4)
@@ -350,9 +369,11 @@ def test_weights_from_gram_terms_match_the_per_vertex_matrices(monkeypatch):
     E_ref = float(((np.einsum("nrh,nh->nr", G, w_ref) - Y) ** 2).sum())
     assert E == pytest.approx(E_ref, rel=1e-9)
     assert lbs_energy(X, w, vb, Y) == pytest.approx(E_ref, rel=1e-9)
-    # reconstruct by blocks: bit-identical to the one-array product
-    full = (G @ w[..., None])[..., 0]
-    np.testing.assert_array_equal(reconstruct(X, w, vb), full)
+    # reconstruct by blocks: bit-identical to one block, and the per-vertex products
+    blocked = reconstruct(X, w, vb)
+    monkeypatch.setattr(bilinear, "BLOCK_BYTES", 2 ** 40)
+    np.testing.assert_array_equal(blocked, reconstruct(X, w, vb))
+    np.testing.assert_allclose(blocked, (G @ w[..., None])[..., 0], rtol=1e-12, atol=1e-13)
 
 
 def test_per_vertex_transforms_by_blocks_are_the_same_arithmetic(monkeypatch):
