@@ -7,6 +7,7 @@ Run from the repository root::
     python benchmarks/run.py                    # every case of issue 5
     python benchmarks/run.py --cases cat-poses:10,15 lion-poses:10
     python benchmarks/run.py --methods hsis --cases horse-gallop:10
+    python benchmarks/run.py --repeat 3         # each run three times, interleaved
 
 Every run (one method on one case) is a separate subprocess of this script
 (``--worker``), so that its wall time and its peak resident memory
@@ -22,6 +23,12 @@ transforms are column-vector 4x4 matrices that map rest positions to each
 frame (global, no inverse bind matrix): ``Rig.transforms = M[..., :3, :4]``.
 Every Dem Bones run checks that conversion: the RMS vertex distance of our LBS
 reconstruction must equal Dem Bones' own ``rmse()`` (relative 1e-6).
+
+With ``--repeat N`` every run is done N times, the methods of a case taking
+turns (hsis, Dem Bones, hsis, ...), and the table keeps each method's median
+run by wall time (the faster thread setting by its median); the settings
+column gives the range of the N times. On a shared machine one run of each
+is often not enough to tell two methods apart.
 
 Outputs (rewritten after every run, so an interrupted benchmark leaves a
 partial table marked as such): ``OUT/NAME.md``, ``OUT/NAME.csv`` and
@@ -293,18 +300,58 @@ def run_child(spec, env_extra, timeout=None):
         return res
 
 
-def plan(cases, methods, threads):
+def plan(cases, methods, threads, repeat=1):
+    """The runs in the order they are done: per case, ``repeat`` rounds of every method."""
     runs = []
     for dataset, H in cases:
-        for m in methods:
-            if _is_hsis(m):
-                runs.append({"dataset": dataset, "handles": H, "method": m})
-            else:
-                nnz = int(m.split("-")[1])
-                for th in threads:
-                    runs.append({"dataset": dataset, "handles": H, "method": m, "nnz": nnz,
-                                 "omp_threads": th})
+        for k in range(1, repeat + 1):
+            for m in methods:
+                if _is_hsis(m):
+                    runs.append({"dataset": dataset, "handles": H, "method": m, "repeat": k})
+                else:
+                    nnz = int(m.split("-")[1])
+                    for th in threads:
+                        runs.append({"dataset": dataset, "handles": H, "method": m, "nnz": nnz,
+                                     "omp_threads": th, "repeat": k})
     return runs
+
+
+def run_key(r):
+    """What tells two runs apart (a run of an older JSON without ``repeat`` is the first)."""
+    return (r["dataset"], r["handles"], r["method"], r.get("omp_threads"), r.get("repeat", 1))
+
+
+def _median_run(group):
+    """The run of median wall time among the successful ones (the lower middle of an even
+    count: a run that happened), else the first run."""
+    ok = sorted((g for g in group if g.get("ok")), key=lambda g: g["method_seconds"])
+    return ok[(len(ok) - 1) // 2] if ok else group[0]
+
+
+def _spread(group):
+    """``"median of N (a-b s)"`` for repeated runs, "" for one."""
+    secs = sorted(g["method_seconds"] for g in group if g.get("ok"))
+    if len(group) < 2:
+        return ""
+    done = f"median of {len(secs)}" + (f" of {len(group)}" if len(secs) < len(group) else "")
+    return done + (f" ({secs[0]:.1f}-{secs[-1]:.1f} s)" if secs else "")
+
+
+def kept_runs(runs_done):
+    """The runs the table shows: hsis's median run of each case and method, and Dem Bones'
+    median run at its faster thread setting (by that median)."""
+    keyed = {}
+    for r in runs_done:
+        keyed.setdefault((r["dataset"], r["handles"], r["method"]), []).append(r)
+    kept = {}
+    for k, group in keyed.items():
+        by_threads = {}
+        for g in group:
+            by_threads.setdefault(g.get("omp_threads"), []).append(g)
+        medians = [_median_run(g) for g in by_threads.values()]
+        ok = [m for m in medians if m.get("ok")]
+        kept[k] = min(ok, key=lambda g: g["method_seconds"]) if ok else medians[0]
+    return kept
 
 
 def references():
@@ -378,29 +425,39 @@ def summarise(runs_done, refs):
         if k not in order:
             order.append(k)
     rank = {c: i for i, c in enumerate(FULL_CASES)}
+    kept = kept_runs(runs_done)
     methods = list(METHODS)
     order.sort(key=lambda k: (rank.get((k[0], k[1]), len(rank)), k[0], k[1], methods.index(k[2])))
     for k in order:
         group = keyed[k]
         dataset, H, method = k
+        best = kept[k]
         if _is_hsis(method):
-            best = group[0]
             settings = METHODS[method]
+            spread = _spread(group)
+            if spread:
+                settings += f"; {spread}"
         else:
-            ok = [g for g in group if g.get("ok")]
-            best = min(ok, key=lambda g: g["method_seconds"]) if ok else group[0]
-            others = []
+            by_threads = {}
             for g in group:
-                if g is best:
+                by_threads.setdefault(g["omp_threads"], []).append(g)
+            others, kept_spread = [], ""
+            for th, runs in by_threads.items():
+                g = _median_run(runs)
+                spread = _spread(runs)
+                if th == best["omp_threads"]:
+                    kept_spread = spread
                     continue
-                th = g["omp_threads"]
-                if g.get("timed_out"):
+                if all(r.get("timed_out") for r in runs):
                     others.append(f"{th} thr stopped at {g['process_seconds']:.0f} s")
                 elif g.get("ok"):
-                    others.append(f"{th} thr {g['method_seconds']:.1f} s")
+                    others.append(f"{th} thr {g['method_seconds']:.1f} s"
+                                  + (f", {spread}" if spread else ""))
                 else:
                     others.append(f"{th} thr failed")
             settings = f"{METHODS[method]}, OMP {best.get('omp_threads')} thr"
+            if kept_spread:
+                settings += f", {kept_spread}"
             if others:
                 settings += " (" + "; ".join(others) + ")"
         ref = refs.get((dataset, H), {})
@@ -524,8 +581,9 @@ def stage_table(runs_done):
     names = ["per_vertex", "closest_flat", "mves", "weights", "refine", "shippable"]
     out = ["| case | method | total s | " + " | ".join(names) + " | closest_flat status | refine iters |",
            "|---|---|---|" + "---|" * len(names) + "---|---|"]
+    kept = {id(r) for r in kept_runs(runs_done).values()}
     for r in runs_done:
-        if not _is_hsis(r["method"]) or not r.get("ok"):
+        if not _is_hsis(r["method"]) or not r.get("ok") or id(r) not in kept:
             continue
         st = r.get("stages", {})
         cells = [_f(st.get(n, {}).get("seconds"), "{:.1f}") for n in names]
@@ -589,32 +647,29 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
         md.append("Warnings of `skin`: " + "; ".join(f"{c}: {w}" for c, w in warn) + ".")
         md.append("")
     if not complete:
-        done = {(r["dataset"], r["handles"], r["method"], r.get("omp_threads")) for r in runs_done}
-        left = [p for p in planned if (p["dataset"], p["handles"], p["method"], p.get("omp_threads")) not in done]
+        done = {run_key(r) for r in runs_done}
+        left = [p for p in planned if run_key(p) not in done]
         md.append("Not run: " + ", ".join(
             f"{p['dataset']} {p['handles']} {p['method']}" + (f" OMP {p['omp_threads']}" if "omp_threads" in p else "")
+            + (f" (run {p['repeat']})" if p.get("repeat", 1) > 1 else "")
             for p in left))
         md.append("")
     (out_dir / f"{name}.md").write_text("\n".join(md))
     with open(out_dir / f"{name}.csv", "w", newline="") as fh:
-        fields = ["dataset", "handles", "method", "nnz", "omp_threads", "ok", "kept_in_table",
+        fields = ["dataset", "handles", "method", "nnz", "omp_threads", "repeat", "ok",
+                  "kept_in_table",
                   "method_seconds", "process_seconds", "peak_mib", "rss_before_method_mib",
                   "e_rms", "max_distance", "weights_per_vertex", "bones", "check", "error",
                   "hsis_published", "ssd_affine", "ssdr", "load_seconds", "library"]
         wr = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
         wr.writeheader()
-        kept = set()
-        for row in rows:
-            kept.add((row["dataset"], row["H"], row["method"], row["settings"]))
+        kept = {id(r) for r in kept_runs(runs_done).values()}
         for r in runs_done:
             ref = refs.get((r["dataset"], r["handles"]), {})
             d = dict(r)
             d.update({"hsis_published": ref.get("hsis"), "ssd_affine": ref.get("ssd_affine"),
                       "ssdr": ref.get("ssdr")})
-            d["kept_in_table"] = any(
-                row["dataset"] == r["dataset"] and row["H"] == r["handles"] and row["method"] == r["method"]
-                and (_is_hsis(r["method"]) or f"OMP {r.get('omp_threads')} thr" in row["settings"].split(" (")[0])
-                for row in rows)
+            d["kept_in_table"] = id(r) in kept
             wr.writerow(d)
     (out_dir / f"{name}.json").write_text(json.dumps(
         {"status": status, "argv": argv, "machine": info, "runs": runs_done, "table": rows,
@@ -646,6 +701,9 @@ def main(argv=None):
     ap.add_argument("--timeout", type=float,
                     help="stop any run after this many seconds (it is reported as stopped, "
                          "with its peak memory so far)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="do every run N times, the methods of a case taking turns; the "
+                         "table keeps each median (default 1)")
     ap.add_argument("--resume", action="store_true",
                     help="keep the runs already in OUT/NAME.json and do only the others")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -664,13 +722,15 @@ def main(argv=None):
         if m not in METHODS:
             ap.error(f"unknown method {m!r}; expected some of {list(METHODS)}")
     threads = [int(t) for t in args.threads.split(",")]
+    if args.repeat < 1:
+        ap.error(f"--repeat must be at least 1, got {args.repeat}")
     name = args.name or ("benchmark-quick" if args.quick and not args.cases else "benchmark")
     out_dir = Path(args.out)
     if not out_dir.is_absolute():
         out_dir = Path.cwd() / out_dir
     refs = references()
     info = machine_info()
-    planned = plan(cases, methods, threads)
+    planned = plan(cases, methods, threads, args.repeat)
     if any(_is_hsis(m) for m in methods):
         # built once per install: not a cost of the runs timed below
         from hsis_nlp.stages import kernels
@@ -680,9 +740,6 @@ def main(argv=None):
     log(f"{len(planned)} runs planned; writing {out_dir / name}.{{md,csv,json}} after each")
     done = []
     first_time = {}
-
-    def run_key(r):
-        return (r["dataset"], r["handles"], r["method"], r.get("omp_threads"))
 
     if args.resume and (out_dir / f"{name}.json").exists():
         old = json.loads((out_dir / f"{name}.json").read_text())
@@ -706,6 +763,8 @@ def main(argv=None):
         env = {}
         timeout = args.timeout
         label = f"{spec['dataset']} H={spec['handles']} {spec['method']}"
+        if args.repeat > 1:
+            label += f" (run {spec['repeat']} of {args.repeat})"
         if not _is_hsis(spec["method"]):
             env["OMP_NUM_THREADS"] = str(spec["omp_threads"])
             label += f" OMP_NUM_THREADS={spec['omp_threads']}"

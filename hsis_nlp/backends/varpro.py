@@ -588,10 +588,12 @@ def _lbfgs_step(pt, data, memory, m):
     s = new.project(new.G - pt.G)
     y = new.g - new.project(pt.g)
     sy = float(np.vdot(s, y))
-    memory = [(new.project(a), new.project(b), c) for a, b, c in memory]
-    if sy > 1e-12 * np.sqrt(float(np.vdot(s, s)) * float(np.vdot(y, y))):
+    keep = sy > 1e-12 * np.sqrt(float(np.vdot(s, s)) * float(np.vdot(y, y)))
+    # the old pairs that stay (m - 1 of them beside a new one), transported to the new point
+    old = memory[max(len(memory) - (m - 1), 0):] if keep else memory
+    memory = [(new.project(a), new.project(b), c) for a, b, c in old]
+    if keep:
         memory.append((s, y, 1.0 / sy))
-        memory = memory[-m:]
     return new, memory, trials
 
 

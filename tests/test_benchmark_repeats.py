@@ -1,0 +1,64 @@
+"""benchmarks/run.py --repeat: the plan interleaves the methods, the table keeps medians."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+_PATH = Path(__file__).resolve().parent.parent / "benchmarks" / "run.py"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("bench_run", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(method, seconds, repeat, threads=None, ok=True):
+    r = {"dataset": "cat-poses", "handles": 10, "method": method, "repeat": repeat,
+         "ok": ok, "method_seconds": seconds, "process_seconds": seconds + 1.0,
+         "peak_mib": 100.0, "e_rms": 1.0, "max_distance": 2.0, "weights_per_vertex": 4,
+         "bones": 10, "check": "ok", "stages": {"closest_flat": {"seconds": seconds / 2}}}
+    if threads is not None:
+        r.update(nnz=4, omp_threads=threads)
+    return r
+
+
+def test_plan_takes_turns_between_the_methods(bench):
+    runs = bench.plan([("cat-poses", 10)], ["hsis", "dembones-4"], [1, 2], repeat=2)
+    assert [(r["method"], r.get("omp_threads"), r["repeat"]) for r in runs] == [
+        ("hsis", None, 1), ("dembones-4", 1, 1), ("dembones-4", 2, 1),
+        ("hsis", None, 2), ("dembones-4", 1, 2), ("dembones-4", 2, 2)]
+    assert len({bench.run_key(r) for r in runs}) == 6
+    # a run of an older JSON (no repeat) is the first of its kind
+    old = dict(runs[0])
+    del old["repeat"]
+    assert bench.run_key(old) == bench.run_key(runs[0])
+
+
+def test_table_keeps_each_median_and_the_ratio_uses_them(bench):
+    runs = [_run("hsis", 5.0, 1), _run("dembones-4", 4.0, 1, 1), _run("dembones-4", 9.0, 1, 2),
+            _run("hsis", 3.0, 2), _run("dembones-4", 6.0, 2, 1), _run("dembones-4", 2.0, 2, 2),
+            _run("hsis", 4.0, 3), _run("dembones-4", 5.0, 3, 1), _run("dembones-4", 3.0, 3, 2),
+            _run("hsis", 1.0, 4, ok=False)]
+    kept = bench.kept_runs(runs)
+    assert kept[("cat-poses", 10, "hsis")] is runs[6]  # 3, 4, 5: median 4 (the failure left out)
+    # medians 5.0 (one thread) and 3.0 (two): the two-thread median run
+    assert kept[("cat-poses", 10, "dembones-4")] is runs[8]
+    rows = {r["method"]: r for r in bench.summarise(runs, {})}
+    assert rows["hsis"]["seconds"] == 4.0 and rows["dembones-4"]["seconds"] == 3.0
+    assert rows["hsis"]["time_over_dembones4"] == pytest.approx(4.0 / 3.0)
+    assert "median of 3 of 4 (3.0-5.0 s)" in rows["hsis"]["settings"]
+    assert "OMP 2 thr, median of 3 (2.0-9.0 s)" in rows["dembones-4"]["settings"]
+    assert "1 thr 5.0 s, median of 3 (4.0-6.0 s)" in rows["dembones-4"]["settings"]
+    stage_rows = [line for line in bench.stage_table(runs).splitlines() if "| hsis |" in line]
+    assert len(stage_rows) == 1 and "| 4.0 |" in stage_rows[0]
+
+
+def test_one_run_each_is_the_table_of_before(bench):
+    runs = [_run("hsis", 5.0, 1), _run("dembones-4", 4.0, 1, 1), _run("dembones-4", 9.0, 1, 2)]
+    rows = {r["method"]: r for r in bench.summarise(runs, {})}
+    assert rows["hsis"]["settings"] == bench.METHODS["hsis"]
+    assert rows["dembones-4"]["settings"] == f"{bench.METHODS['dembones-4']}, OMP 1 thr (2 thr 9.0 s)"
