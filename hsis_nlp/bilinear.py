@@ -638,8 +638,7 @@ def reconstruct(W, C, vb):
     G = W.reshape(-1, 4 * H)  # (3P, 4H): G[r, c H + h] = W[4 r + c, h]
     out = np.empty((N, G.shape[0]))
     for b in vertex_blocks(N, 8 * 4 * H):
-        K = (vb[b][:, :, None] * C[b][:, None, :]).reshape(-1, 4 * H)
-        np.matmul(K, G.T, out=out[b])
+        np.matmul(_kron_rows(vb[b].T, C[b].T).T, G.T, out=out[b])
     return out
 
 
