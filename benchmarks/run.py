@@ -322,19 +322,31 @@ def run_key(r):
 
 
 def _median_run(group):
-    """The run of median wall time among the successful ones (the lower middle of an even
-    count: a run that happened), else the first run."""
-    ok = sorted((g for g in group if g.get("ok")), key=lambda g: g["method_seconds"])
-    return ok[(len(ok) - 1) // 2] if ok else group[0]
+    """The run of median wall time (the lower middle of an even count: a run that
+    happened). A run that was stopped or failed counts as slower than any that finished,
+    so a median that falls on one is not a time (the run returned is not ``ok``)."""
+    ranked = sorted(group, key=lambda g: (not g.get("ok"), g.get("method_seconds") or 0.0))
+    return ranked[(len(ranked) - 1) // 2]
 
 
 def _spread(group):
-    """``"median of N (a-b s)"`` for repeated runs, "" for one."""
-    secs = sorted(g["method_seconds"] for g in group if g.get("ok"))
+    """``"median of N (a-b s)"`` for repeated runs, with how many did not finish; "" for
+    one run."""
     if len(group) < 2:
         return ""
-    done = f"median of {len(secs)}" + (f" of {len(group)}" if len(secs) < len(group) else "")
-    return done + (f" ({secs[0]:.1f}-{secs[-1]:.1f} s)" if secs else "")
+    secs = sorted(g["method_seconds"] for g in group if g.get("ok"))
+    text = f"median of {len(group)}" + (f" ({secs[0]:.1f}-{secs[-1]:.1f} s)" if secs else "")
+    if len(secs) < len(group):
+        text += f", {len(group) - len(secs)} not finished"
+    return text
+
+
+def _by_threads(group):
+    """The runs of one case and method by their Dem Bones thread setting (None for hsis)."""
+    out = {}
+    for g in group:
+        out.setdefault(g.get("omp_threads"), []).append(g)
+    return out
 
 
 def kept_runs(runs_done):
@@ -345,10 +357,7 @@ def kept_runs(runs_done):
         keyed.setdefault((r["dataset"], r["handles"], r["method"]), []).append(r)
     kept = {}
     for k, group in keyed.items():
-        by_threads = {}
-        for g in group:
-            by_threads.setdefault(g.get("omp_threads"), []).append(g)
-        medians = [_median_run(g) for g in by_threads.values()]
+        medians = [_median_run(g) for g in _by_threads(group).values()]
         ok = [m for m in medians if m.get("ok")]
         kept[k] = min(ok, key=lambda g: g["method_seconds"]) if ok else medians[0]
     return kept
@@ -414,7 +423,8 @@ def _f(x, fmt="{:.2f}"):
 
 
 def summarise(runs_done, refs):
-    """Table rows: hsis runs, and per Dem Bones setting the faster thread run."""
+    """Table rows: per case and method the run :func:`kept_runs` keeps (hsis's median run,
+    Dem Bones' median run at its faster thread setting), the others noted in ``settings``."""
     rows = []
     keyed = {}
     for r in runs_done:
@@ -438,23 +448,20 @@ def summarise(runs_done, refs):
             if spread:
                 settings += f"; {spread}"
         else:
-            by_threads = {}
-            for g in group:
-                by_threads.setdefault(g["omp_threads"], []).append(g)
             others, kept_spread = [], ""
-            for th, runs in by_threads.items():
+            for th, runs in _by_threads(group).items():
                 g = _median_run(runs)
                 spread = _spread(runs)
                 if th == best["omp_threads"]:
                     kept_spread = spread
                     continue
-                if all(r.get("timed_out") for r in runs):
-                    others.append(f"{th} thr stopped at {g['process_seconds']:.0f} s")
-                elif g.get("ok"):
-                    others.append(f"{th} thr {g['method_seconds']:.1f} s"
-                                  + (f", {spread}" if spread else ""))
+                if g.get("ok"):
+                    text = f"{th} thr {g['method_seconds']:.1f} s"
+                elif g.get("timed_out"):
+                    text = f"{th} thr stopped at {g['process_seconds']:.0f} s"
                 else:
-                    others.append(f"{th} thr failed")
+                    text = f"{th} thr failed"
+                others.append(text + (f", {spread}" if spread else ""))
             settings = f"{METHODS[method]}, OMP {best.get('omp_threads')} thr"
             if kept_spread:
                 settings += f", {kept_spread}"
@@ -612,8 +619,12 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
               f"{', '.join(f'{x:.1f}' for x in info['loadavg_end'])} (a shared machine: timings are noisy). "
               f"Python {info['python']}; " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()) + ".")
     md.append("")
+    repeats = max((r.get("repeat", 1) for r in runs_done), default=1)
     md.append("`s (wall)`: wall time of the method call alone (`skin(...)` or "
-              "`py_dem_bones.solve_skinning(...)`); `process s`: the whole subprocess "
+              "`py_dem_bones.solve_skinning(...)`)"
+              + (f"; with `--repeat {repeats}` every column is of each method's median run, "
+                 "the range of the times in `settings`" if repeats > 1 else "")
+              + "; `process s`: the whole subprocess "
               "(imports, reading the OBJ files, evaluation); `peak MiB`: peak resident memory "
               "of that subprocess. E_RMS and max err (thousandths of half the rest bounding-box "
               "diagonal) and w/vtx come from `hsis_nlp.evaluate` on each method's rig. "
@@ -636,13 +647,15 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
     libs = {}
     for r in runs_done:
         if _is_hsis(r["method"]):
-            libs.setdefault(r.get("library") or "not recorded", []).append(f"{r['dataset']} {r['handles']}")
+            cases = libs.setdefault(r.get("library") or "not recorded", [])
+            if f"{r['dataset']} {r['handles']}" not in cases:  # once, whatever --repeat
+                cases.append(f"{r['dataset']} {r['handles']}")
     md.append("Library revision of the `skin` runs (read by each run when it started; other "
               "engineers commit meanwhile): "
               + "; ".join(f"{lib}: {', '.join(cs)}" for lib, cs in libs.items()) + ".")
     md.append("")
-    warn = [(f"{r['dataset']} {r['handles']}", w) for r in runs_done
-            if _is_hsis(r["method"]) for w in r.get("warnings", [])]
+    warn = list(dict.fromkeys((f"{r['dataset']} {r['handles']}", w) for r in runs_done
+                              if _is_hsis(r["method"]) for w in r.get("warnings", [])))
     if warn:
         md.append("Warnings of `skin`: " + "; ".join(f"{c}: {w}" for c, w in warn) + ".")
         md.append("")
@@ -753,7 +766,8 @@ def main(argv=None):
         raw_argv = old.get("argv", raw_argv)
         for r in done:
             if not _is_hsis(r["method"]) and r.get("ok"):
-                first_time.setdefault((r["dataset"], r["handles"], r["method"]), r["process_seconds"])
+                first_time.setdefault((r["dataset"], r["handles"], r["method"], r.get("repeat", 1)),
+                                      r["process_seconds"])
         log(f"resuming: {len(done)} runs kept from {out_dir / name}.json")
     have = {run_key(r) for r in done}
     t_all = time.perf_counter()
@@ -768,7 +782,8 @@ def main(argv=None):
         if not _is_hsis(spec["method"]):
             env["OMP_NUM_THREADS"] = str(spec["omp_threads"])
             label += f" OMP_NUM_THREADS={spec['omp_threads']}"
-            key = (spec["dataset"], spec["handles"], spec["method"])
+            # raced against the first thread setting's run of the same round
+            key = (spec["dataset"], spec["handles"], spec["method"], spec["repeat"])
             if key in first_time:
                 race = THREAD_RACE_FACTOR * first_time[key] + THREAD_RACE_SLACK
                 timeout = race if timeout is None else min(timeout, race)
@@ -776,7 +791,7 @@ def main(argv=None):
         res = run_child(spec, env, timeout)
         res.update(spec)
         if not _is_hsis(spec["method"]) and res.get("ok"):
-            key = (spec["dataset"], spec["handles"], spec["method"])
+            key = (spec["dataset"], spec["handles"], spec["method"], spec["repeat"])
             first_time.setdefault(key, res["process_seconds"])
         done.append(res)
         if res.get("ok"):

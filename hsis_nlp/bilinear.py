@@ -635,6 +635,9 @@ def reconstruct(W, C, vb):
     vb : (N, 4) float array
     """
     N, H = C.shape
+    if W.shape[1] != H or W.shape[0] % 4 or vb.shape != (N, 4):
+        raise ValueError(f"reconstruct: W {W.shape}, C {C.shape} and vb {vb.shape} do not "
+                         "fit (12P, H), (N, H) and (N, 4)")
     G = W.reshape(-1, 4 * H)  # (3P, 4H): G[r, c H + h] = W[4 r + c, h]
     out = np.empty((N, G.shape[0]))
     for b in vertex_blocks(N, 8 * 4 * H):

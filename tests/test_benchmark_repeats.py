@@ -44,13 +44,14 @@ def test_table_keeps_each_median_and_the_ratio_uses_them(bench):
             _run("hsis", 4.0, 3), _run("dembones-4", 5.0, 3, 1), _run("dembones-4", 3.0, 3, 2),
             _run("hsis", 1.0, 4, ok=False)]
     kept = bench.kept_runs(runs)
-    assert kept[("cat-poses", 10, "hsis")] is runs[6]  # 3, 4, 5: median 4 (the failure left out)
+    # 3, 4, 5 and a failure (slower than any that finished): the lower middle, 4
+    assert kept[("cat-poses", 10, "hsis")] is runs[6]
     # medians 5.0 (one thread) and 3.0 (two): the two-thread median run
     assert kept[("cat-poses", 10, "dembones-4")] is runs[8]
     rows = {r["method"]: r for r in bench.summarise(runs, {})}
     assert rows["hsis"]["seconds"] == 4.0 and rows["dembones-4"]["seconds"] == 3.0
     assert rows["hsis"]["time_over_dembones4"] == pytest.approx(4.0 / 3.0)
-    assert "median of 3 of 4 (3.0-5.0 s)" in rows["hsis"]["settings"]
+    assert "median of 4 (3.0-5.0 s), 1 not finished" in rows["hsis"]["settings"]
     assert "OMP 2 thr, median of 3 (2.0-9.0 s)" in rows["dembones-4"]["settings"]
     assert "1 thr 5.0 s, median of 3 (4.0-6.0 s)" in rows["dembones-4"]["settings"]
     stage_rows = [line for line in bench.stage_table(runs).splitlines() if "| hsis |" in line]
@@ -62,3 +63,16 @@ def test_one_run_each_is_the_table_of_before(bench):
     rows = {r["method"]: r for r in bench.summarise(runs, {})}
     assert rows["hsis"]["settings"] == bench.METHODS["hsis"]
     assert rows["dembones-4"]["settings"] == f"{bench.METHODS['dembones-4']}, OMP 1 thr (2 thr 9.0 s)"
+
+
+def test_a_setting_whose_runs_were_stopped_is_not_kept_for_the_one_that_finished(bench):
+    stopped = [_run("dembones-4", 0.0, k, 2, ok=False) for k in (2, 3)]
+    for r in stopped:
+        r.update(timed_out=True, process_seconds=16.0)
+    runs = [_run("dembones-4", 10.0, k, 1) for k in (1, 2, 3)] + [_run("dembones-4", 9.0, 1, 2)]
+    runs += stopped
+    kept = bench.kept_runs(runs)[("cat-poses", 10, "dembones-4")]
+    assert kept["omp_threads"] == 1 and kept["method_seconds"] == 10.0
+    row = bench.summarise(runs, {})[0]
+    assert "OMP 1 thr, median of 3 (10.0-10.0 s)" in row["settings"]
+    assert "(2 thr stopped at 16 s, median of 3 (9.0-9.0 s), 2 not finished)" in row["settings"]

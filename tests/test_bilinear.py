@@ -205,12 +205,15 @@ def test_reconstruct_is_each_vertex_matrix_times_its_coefficients(monkeypatch, b
     C = rng.standard_normal((53, 5))
     if block_bytes:  # blocks of 7 vertices, the last one short
         monkeypatch.setattr(bl, "BLOCK_BYTES", block_bytes)
+        assert [b.stop - b.start for b in bl.vertex_blocks(53, 8 * 4 * 5)][-2:] == [7, 4]
     rec = reconstruct(W, C, vb)
     ref = np.einsum("nrh,nh->nr", vertex_matrices(W, vb), C)
     np.testing.assert_allclose(rec, ref, rtol=1e-13, atol=1e-13)
     # a column-major W is the same flat
     np.testing.assert_allclose(reconstruct(np.asfortranarray(W), C, vb), ref, rtol=1e-13,
                                atol=1e-13)
+    with pytest.raises(ValueError, match="do not fit"):
+        reconstruct(W[:, :4], C, vb)
 
 
 def test_handles_from_rows_is_handles_given_coefficients():

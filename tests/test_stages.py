@@ -369,11 +369,11 @@ def test_weights_from_gram_terms_match_the_per_vertex_matrices(monkeypatch):
     E_ref = float(((np.einsum("nrh,nh->nr", G, w_ref) - Y) ** 2).sum())
     assert E == pytest.approx(E_ref, rel=1e-9)
     assert lbs_energy(X, w, vb, Y) == pytest.approx(E_ref, rel=1e-9)
-    # reconstruct by blocks: bit-identical to one block, and the per-vertex products
-    blocked = reconstruct(X, w, vb)
-    monkeypatch.setattr(bilinear, "BLOCK_BYTES", 2 ** 40)
-    np.testing.assert_array_equal(blocked, reconstruct(X, w, vb))
-    np.testing.assert_allclose(blocked, (G @ w[..., None])[..., 0], rtol=1e-12, atol=1e-13)
+    # reconstruct by blocks of 7 vertices: the per-vertex products
+    monkeypatch.setattr(bilinear, "BLOCK_BYTES", 8 * 4 * H * 7)
+    assert len(bilinear.vertex_blocks(len(vb), 8 * 4 * H)) > 1
+    np.testing.assert_allclose(reconstruct(X, w, vb), (G @ w[..., None])[..., 0], rtol=1e-12,
+                               atol=1e-13)
 
 
 def test_per_vertex_transforms_by_blocks_are_the_same_arithmetic(monkeypatch):
