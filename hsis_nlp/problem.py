@@ -333,7 +333,9 @@ class Problem:
 
         A stage may set ``numeric_f`` (``x -> float``), a numpy evaluation of
         the same objective (tested against the symbolic one): the closest
-        flat's mapped SX objective is far slower per call (TUNING.md).
+        flat's mapped SX objective is far slower per call (TUNING.md). Its
+        values at the last two points are kept (for the same ``numeric_f``),
+        so the data it reads must not be changed in place.
         """
         x = self._check_x(x)
         if self.numeric_f is not None:
