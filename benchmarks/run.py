@@ -422,7 +422,7 @@ def _f(x, fmt="{:.2f}"):
     return "" if x is None else fmt.format(x)
 
 
-def summarise(runs_done, refs):
+def summarise(runs_done, refs, kept=None):
     """Table rows: per case and method the run :func:`kept_runs` keeps (hsis's median run,
     Dem Bones' median run at its faster thread setting), the others noted in ``settings``."""
     rows = []
@@ -435,7 +435,7 @@ def summarise(runs_done, refs):
         if k not in order:
             order.append(k)
     rank = {c: i for i, c in enumerate(FULL_CASES)}
-    kept = kept_runs(runs_done)
+    kept = kept_runs(runs_done) if kept is None else kept
     methods = list(METHODS)
     order.sort(key=lambda k: (rank.get((k[0], k[1]), len(rank)), k[0], k[1], methods.index(k[2])))
     for k in order:
@@ -584,11 +584,11 @@ def markdown_table(rows):
     return "\n".join(out)
 
 
-def stage_table(runs_done):
+def stage_table(runs_done, kept=None):
     names = ["per_vertex", "closest_flat", "mves", "weights", "refine", "shippable"]
     out = ["| case | method | total s | " + " | ".join(names) + " | closest_flat status | refine iters |",
            "|---|---|---|" + "---|" * len(names) + "---|---|"]
-    kept = {id(r) for r in kept_runs(runs_done).values()}
+    kept = {id(r) for r in (kept_runs(runs_done) if kept is None else kept).values()}
     for r in runs_done:
         if not _is_hsis(r["method"]) or not r.get("ok") or id(r) not in kept:
             continue
@@ -604,7 +604,8 @@ def stage_table(runs_done):
 
 def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv):
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows = summarise(runs_done, refs)
+    kept = kept_runs(runs_done)
+    rows = summarise(runs_done, refs, kept)
     targets = check_targets(rows)
     info = dict(info)
     info.setdefault("loadavg_end", list(os.getloadavg()))
@@ -642,7 +643,7 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
     md.append("")
     md.append("## Where the time goes in `skin` (report['stages'], seconds)")
     md.append("")
-    md.append(stage_table(runs_done))
+    md.append(stage_table(runs_done, kept))
     md.append("")
     libs = {}
     for r in runs_done:
@@ -676,13 +677,13 @@ def write_outputs(out_dir, name, info, planned, runs_done, refs, complete, argv)
                   "hsis_published", "ssd_affine", "ssdr", "load_seconds", "library"]
         wr = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
         wr.writeheader()
-        kept = {id(r) for r in kept_runs(runs_done).values()}
+        kept_ids = {id(r) for r in kept.values()}
         for r in runs_done:
             ref = refs.get((r["dataset"], r["handles"]), {})
             d = dict(r)
             d.update({"hsis_published": ref.get("hsis"), "ssd_affine": ref.get("ssd_affine"),
                       "ssdr": ref.get("ssdr")})
-            d["kept_in_table"] = id(r) in kept
+            d["kept_in_table"] = id(r) in kept_ids
             wr.writerow(d)
     (out_dir / f"{name}.json").write_text(json.dumps(
         {"status": status, "argv": argv, "machine": info, "runs": runs_done, "table": rows,

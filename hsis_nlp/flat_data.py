@@ -88,11 +88,6 @@ class FlatData:
             _compiled_kernels()
         self.workers = threads.pool_threads(len(self.parts))
 
-    @property
-    def N(self):
-        """The number of vertices."""
-        return self.vb.shape[0]
-
     def _run(self, fn, jobs):
         """``[fn(*job) for job in jobs]`` (one job a part), side by side on the workers."""
         return threads.side_by_side(fn, jobs, self.workers)
@@ -108,7 +103,8 @@ class FlatData:
         rows : list of (H+1, N_j) float arrays
         energies : list of (N_j,) float arrays
         """
-        coef = _gram_coef(W)
+        # the quadratic part's coefficients once for every part (the compiled path's input)
+        coef = _gram_coef(W) if _compiled_kernels() is not None else None
         out = self._run(_gram_schur_solve, [(W, vb, Y, cst, ridge, coef)
                                             for vb, Y, cst in self.parts])
         return [o[0] for o in out], [o[1] for o in out]
@@ -145,9 +141,9 @@ class FlatData:
         sums = self._run(_normal_part, [(cst.vbT, Y, r) for (_, Y, cst), r
                                         in zip(self.parts, rows)])
         S, KY = sums[0]
-        for s, ky in sums[1:]:
-            S = S + s
-            KY = KY + ky
+        for s, ky in sums[1:]:  # each worker's arrays are its own
+            S += s
+            KY += ky
         return S, KY
 
 
@@ -155,3 +151,9 @@ def _normal_part(vbT, Y, rows):
     """One part's ``(K K^T, K Y)`` from ``vbT`` (4, N_j), ``Y`` (N_j, 3P) and its rows
     ``[1, z, 1]`` (H+1, N_j)."""
     return _normal_terms(_kron_rows(vbT, rows[:-1]), Y)
+
+
+def total_energy(energies, tail=0.0):
+    """``E = sum_i max(e_i, 0) + tail`` of each part's per-vertex energies (N_j,) (a list),
+    the parts added in order."""
+    return float(sum(np.maximum(e, 0.0).sum() for e in energies)) + tail

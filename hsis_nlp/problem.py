@@ -255,6 +255,7 @@ class Problem:
             # built on first use by hessian_of_lagrangian()
             self._hess_lag_builder, self.hess_lag = self.hess_lag, None
         self._fun_cache = {}
+        self._numeric_f_values = []  # (numeric_f, x bytes, value) of the last two points
 
     def __getattr__(self, name):
         # only called when normal lookup fails: the lazily built objective and function
@@ -343,7 +344,7 @@ class Problem:
             # again by the stage that reports them; a large flat's evaluation is a pass
             # over all the data)
             fn, key = self.numeric_f, x.tobytes()
-            kept = self.__dict__.setdefault("_numeric_f_values", [])
+            kept = self._numeric_f_values
             for kept_fn, kept_key, v in kept:
                 if kept_fn is fn and kept_key == key:
                     return v

@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, flat_constants, flat_energy
-from ..flat_data import FlatData
+from ..flat_data import FlatData, total_energy
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -71,21 +71,18 @@ def _sweeps(W, vb, Y, max_iter, tol, atol, deadline, extrap, callback=None, it0=
     size = Y.size if size is None else size
     data = FlatData(vb, Y, constants)
 
-    def energy(e):
-        return float(sum(part.sum() for part in e)) + tail
-
     C, e = data.flat_solve(W)  # each part's rows [1, z, 1]
-    E = energy(e)
+    E = total_energy(e, tail)
     hist = []
     alpha, status, message, it = ALPHA_START, Status.ITERATION_LIMIT, "iteration limit", 0
     for it in range(1, max_iter + 1):
         Wn = data.handles(C)
         Cn, en = data.flat_solve(Wn)
-        En = energy(en)
+        En = total_energy(en, tail)
         if extrap:
             We = W + alpha * (Wn - W)
             Ce, ee = data.flat_solve(We)
-            Ee = energy(ee)
+            Ee = total_energy(ee, tail)
             if Ee < En:
                 Wn, Cn, En = We, Ce, Ee
                 alpha = min(alpha * ALPHA_GROW, ALPHA_MAX)

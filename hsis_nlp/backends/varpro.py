@@ -64,8 +64,8 @@ import time
 import numpy as np
 
 from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _augmented_gram, _flat_solve, \
-    _gram_schur_solve, _kron_rows, _normal_terms, _packed_layout, _packed_schur_solve
-from ..flat_data import FlatData
+    _kron_rows, _normal_terms, _packed_layout, _packed_schur_solve
+from ..flat_data import FlatData, total_energy
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -217,27 +217,23 @@ def _solved(W, data, hessian=False, tail=0.0):
     the ridged ``M_i^T M_i`` (N, H-1, H-1) (else None; with it, one part: all vertices)."""
     H = W.shape[1]
     k = H - 1
-    if not hessian:
+    if not (hessian and k):  # (a point, H = 1: no M_i^T M_i to invert)
         rows, energies = data.solve(W, RIDGE)
-        return rows, float(sum(np.maximum(e, 0.0).sum() for e in energies)) + tail, None
+        return rows, total_energy(energies, tail), None
     vb, Y, cst = data.vb, data.Y, data.cst
     N = vb.shape[0]
-    if not k:
-        ones_z_one, energy = _gram_schur_solve(W, vb, Y, cst, RIDGE)
-        return [ones_z_one], float(np.maximum(energy, 0.0).sum()) + tail, None
     Ap = _augmented_gram(W, vb, Y, cst)
     delta = RIDGE * Ap[-1] + 1e-300
-    Minv = None
-    if k:  # before the Schur solve, which works in place on Ap
-        off, rows, cols = _packed_layout(H)
-        inner = rows < k
-        MtM = np.zeros((N, k, k))
-        MtM[:, rows[inner], cols[inner]] = Ap[:off[H]][inner].T
-        MtM[:, cols[inner], rows[inner]] = Ap[:off[H]][inner].T
-        MtM[:, np.arange(k), np.arange(k)] += delta[:, None]
-        Minv = np.linalg.inv(MtM)
+    # the inverses before the Schur solve, which works in place on Ap
+    off, rows, cols = _packed_layout(H)
+    inner = rows < k
+    MtM = np.zeros((N, k, k))
+    MtM[:, rows[inner], cols[inner]] = Ap[:off[H]][inner].T
+    MtM[:, cols[inner], rows[inner]] = Ap[:off[H]][inner].T
+    MtM[:, np.arange(k), np.arange(k)] += delta[:, None]
+    Minv = np.linalg.inv(MtM)
     ones_z_one, energy = _packed_schur_solve(Ap[:-1], H, delta)
-    return [ones_z_one], float(np.maximum(energy, 0.0).sum()) + tail, Minv
+    return [ones_z_one], total_energy([energy], tail), Minv
 
 
 def _pcg(pt, lam, max_iter, rtol):
