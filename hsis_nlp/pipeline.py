@@ -60,8 +60,11 @@ FLAT_DEFAULTS = {
     # L-BFGS after a short ALS start: up to 600 L-BFGS iterations on its subsample (a
     # quarter of the vertices), 200 on half of them, then up to 120 on every vertex (30
     # after those on half, VARPRO_MAX_ITER_AFTER_MID) unless it converges first (tol on
-    # the optimality measure; see TUNING.md)
-    "varpro": {"max_time": 60.0, "max_iter": 120, "sub_iter": 600, "mid_iter": 200},
+    # the optimality measure); where that quarter holds at least 1.3 M values of the
+    # poses (vertices x 3P), 1200 on tenths of the vertices in turn instead of those on
+    # the quarter and the half (see TUNING.md)
+    "varpro": {"max_time": 60.0, "max_iter": 120, "sub_iter": 600, "mid_iter": 200,
+               "chunk_values": 1_300_000},
 }
 #: varpro's iterations on every vertex after those on half of them (unless the user sets
 #: max_iter): a mesh too small for the subsamples gets FLAT_DEFAULTS' 120
@@ -252,7 +255,9 @@ def flat_options(options, n_vertices=None, handles=None):
     (:data:`RIGID_FLAT_DEFAULTS`): those rigs had lower E_RMS, in less time,
     than from the dense default's. With ``n_vertices`` and ``handles``, varpro's default
     ``max_iter`` is :data:`VARPRO_MAX_ITER_AFTER_MID` where its phase on half
-    the vertices runs (:func:`~hsis_nlp.backends.varpro.mid_size`).
+    the vertices runs (:func:`~hsis_nlp.backends.varpro.mid_size`), or would run but for
+    the chunks taken in turn that replace it on large data
+    (:func:`~hsis_nlp.backends.varpro.chunk_size`).
     """
     base = options.flat_solver.partition(":")[0]
     shippable_rigid = options.rigid and options.max_influences is not None
@@ -458,11 +463,17 @@ def closest_flat_stage(values, options, log):
             log.count("closest flat", it, total, f"E_RMS ~ {inp.e_rms(E):.4f} {where}")
         res = solve(flat, options.flat_solver, fopts, callback=cb)
     elif base == "varpro":
-        from .backends.varpro import check_options as varpro_options, mid_size, subsample_size
+        from .backends.varpro import check_options as varpro_options, chunk_size, mid_size, \
+            subsample_size
         vo = varpro_options(fopts)
         N = inp.rest.shape[0]
         n_sub = int(round(float(vo["als_warmup_fraction"]) * N))
-        if subsample_size(N, inp.H, vo):
+        n_chunk = chunk_size(N, inp.H, 3 * inp.poses.shape[0], vo)
+        if n_chunk:
+            start = (f"{vo['als_warmup_iter']} ALS sweeps on {n_sub} of the {N} vertices, up "
+                     f"to {vo['chunk_iter']} L-BFGS iterations on chunks of {n_chunk} "
+                     f"vertices in turn ({vo['chunk_every']} on each)")
+        elif subsample_size(N, inp.H, vo):
             n_mid = mid_size(N, inp.H, vo)
             start = (f"{vo['als_warmup_iter']} ALS sweeps and up to {vo['sub_iter']} L-BFGS "
                      f"iterations on {n_sub} of the {N} vertices"

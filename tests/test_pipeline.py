@@ -106,6 +106,22 @@ def test_varpro_default_iterations_on_all_vertices_follow_the_phases_that_ran():
         pipeline.FLAT_DEFAULTS["varpro"]["max_iter"]
 
 
+def test_varpro_chunks_in_turn_on_long_sequences_and_large_meshes_only():
+    from hsis_nlp.backends.varpro import check_options, chunk_size, mid_size
+
+    vo = check_options(pipeline.flat_options(pipeline.skin_options(handles=20)))
+    # the shared animations' quarters hold far fewer values than CHUNK's threshold:
+    # cat-poses (7207 vertices, 9 poses) and horse-gallop (8431, 48) keep their phases
+    assert chunk_size(7207, 20, 27, vo) == 0 and mid_size(7207, 20, vo) == 3604
+    assert chunk_size(8431, 20, 144, vo) == 0
+    # 10,069 vertices x 400 poses and 40,892 x 50: a tenth of the vertices per chunk
+    assert chunk_size(10069, 20, 1200, vo) == 1007
+    assert chunk_size(40892, 20, 150, vo) == 4089
+    # and after them the same 30 iterations on all vertices as after the half
+    assert pipeline.flat_options(pipeline.skin_options(handles=20), 10069, 20)["max_iter"] \
+        == pipeline.VARPRO_MAX_ITER_AFTER_MID
+
+
 def test_varpro_flat_reports_its_convergence(small):
     lines = []
     kw = dict(handles=3, refine=False)

@@ -51,7 +51,11 @@ back-end starts with ALS sweeps on a subsample of the vertices
 the first, steep part, then (L-BFGS only) up to ``sub_iter`` L-BFGS
 iterations on the same subsample, each costing about that fraction of a
 full one, and up to ``mid_iter`` on a subsample twice that size which
-holds it, before the iterations on every vertex. Every phase works on the
+holds it, before the iterations on every vertex. Where that subsample holds
+at least ``chunk_values`` values of the poses, up to ``chunk_iter`` L-BFGS
+iterations on disjoint chunks of ``chunk_fraction`` of the vertices, taken
+in turn, replace those two phases: no fixed sample's own optimum pulls the
+flat, so the samples can be smaller (:func:`chunk_size`). Every phase works on the
 data's principal coordinates when some directions of the poses hold
 almost none of the energy (``principal_rtol``,
 :func:`~hsis_nlp.bilinear.principal_coordinates`), and the result is
@@ -65,7 +69,7 @@ import numpy as np
 
 from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _augmented_gram, _flat_solve, \
     _kron_rows, _normal_terms, _packed_layout, _packed_schur_solve
-from ..flat_data import FlatData, total_energy
+from ..flat_data import PARTS, FlatData, total_energy
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -73,6 +77,7 @@ from ..result import Result, Status
 DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
             "memory": 1, "als_warmup_iter": 50, "als_warmup_fraction": 0.25,
             "warmup_min_vertices": 1000, "seed": 0, "sub_iter": 400, "mid_iter": 0,
+            "chunk_values": 0, "chunk_fraction": 0.1, "chunk_every": 50, "chunk_iter": 1200,
             "cg_max_iter": 50,
             "cg_tol": 0.1,
             "lambda_init": 1e-3, "principal_rtol": PRINCIPAL_RTOL}
@@ -80,8 +85,9 @@ DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
 TIME_OPTION = "max_time"
 METHODS = ("lbfgs", "gauss-newton")
 _INT = ("max_iter", "memory", "als_warmup_iter", "warmup_min_vertices", "seed", "sub_iter",
-        "mid_iter", "cg_max_iter")
-_FLOAT = ("tol", "max_time", "als_warmup_fraction", "cg_tol", "lambda_init", "principal_rtol")
+        "mid_iter", "chunk_values", "chunk_every", "chunk_iter", "cg_max_iter")
+_FLOAT = ("tol", "max_time", "als_warmup_fraction", "chunk_fraction", "cg_tol", "lambda_init",
+          "principal_rtol")
 #: relative ridge on each M_i^T M_i (as the closest-flat problem's)
 RIDGE = 1e-12
 #: a failed line search where one more ALS half-step would lower E by at most
@@ -125,6 +131,11 @@ def check_options(options, algorithm=None):
     if not 0.0 <= opts["als_warmup_fraction"] <= 1.0:
         raise SolverError("varpro: als_warmup_fraction must be in [0, 1], got "
                           f"{opts['als_warmup_fraction']!r}")
+    if not 0.0 < opts["chunk_fraction"] < 1.0:
+        raise SolverError("varpro: chunk_fraction must be in (0, 1), got "
+                          f"{opts['chunk_fraction']!r}")
+    if opts["chunk_every"] < 1:
+        raise SolverError(f"varpro: chunk_every must be >= 1, got {opts['chunk_every']!r}")
     if opts["method"] == "lbfgs" and opts["memory"] < 1:
         raise SolverError(f"varpro: memory must be >= 1 for lbfgs, got {opts['memory']!r}")
     return opts
@@ -372,6 +383,12 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     ``mid_iter`` (L-BFGS iterations after those on twice as many vertices,
     the subsample among them, when that is fewer than all: see
     :func:`mid_size`),
+    ``chunk_values`` / ``chunk_fraction`` / ``chunk_every`` / ``chunk_iter``
+    (when the subsample holds at least ``chunk_values`` values of the poses,
+    vertices x 3P, instead of those two phases: ``chunk_iter`` L-BFGS
+    iterations on disjoint chunks of ``chunk_fraction`` of the vertices in
+    turn, ``chunk_every`` on each; see :func:`chunk_size`; 0 values for
+    never),
     ``cg_max_iter``, ``cg_tol``, ``lambda_init`` (Gauss-Newton),
     ``principal_rtol`` (every phase on the data's principal coordinates,
     :func:`~hsis_nlp.bilinear.principal_coordinates`, dropping directions
@@ -426,7 +443,8 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     start = None  # the flat solve at W, when the subsample phase compared it
     sub_note = ""
     if not gn:
-        Ws, n_sub_it, sub_note = _subsample_phase(W, vb, work.Y, opts, deadline, tail)
+        Ws, n_sub_it, sub_note = _subsample_phase(W, vb, work.Y, opts, deadline, tail,
+                                                  columns=Y.shape[1])
         if n_sub_it:  # kept only if it helped the whole problem
             Ws = orthonormal_flat(Ws)
             at_sub, start = _solved(Ws, work, tail=tail), _solved(W, work, tail=tail)
@@ -513,7 +531,27 @@ def mid_size(N, H, opts):
     return 2 * n_sub
 
 
-def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
+def chunk_size(N, H, columns, opts):
+    """Vertices of each chunk of the rotating subsample phase, 0 when it does not run.
+
+    It runs instead of the phases on the subsample and on twice as many
+    vertices when the subsample (:func:`subsample_size`) holds at least
+    ``chunk_values`` values of the poses (its vertices x ``columns``, the
+    data's 3P): there a point's products, not its fixed costs, take the
+    time, so smaller samples make cheaper iterations. A chunk has
+    ``chunk_fraction`` of the ``N`` vertices, at least
+    ``warmup_min_vertices`` and 4H; at least two must fit.
+    """
+    n_sub = subsample_size(N, H, opts)
+    limit = int(opts["chunk_values"])
+    if not n_sub or limit <= 0 or int(opts["chunk_iter"]) <= 0 or n_sub * columns < limit:
+        return 0
+    n = max(int(round(float(opts["chunk_fraction"]) * N)), int(opts["warmup_min_vertices"]),
+            4 * H)
+    return n if 2 * n <= N else 0
+
+
+def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0, columns=None):
     """L-BFGS on the ALS warm-up's vertex subsample from ``W``, then on one twice its size:
     the flat (12P, H), the iterations done and a note for the message ("" when the phase
     did not run).
@@ -529,6 +567,9 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
     subsample among them): the subsample's own optimum is not the whole
     problem's, and a larger sample moves towards it at half the cost of
     the full iterations (TUNING.md).
+
+    With :func:`chunk_size` of ``columns`` (default ``Y``'s) above 0, the
+    iterations go to :func:`_chunk_phase` instead.
     """
     N = vb.shape[0]
     H = W.shape[1]
@@ -536,6 +577,9 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
     if not n_sub:
         return W, 0, ""
     order = np.random.default_rng(int(opts["seed"])).permutation(N)
+    n_chunk = chunk_size(N, H, Y.shape[1] if columns is None else columns, opts)
+    if n_chunk:
+        return _chunk_phase(W, vb, Y, opts, deadline, tail, order, n_chunk)
     done, notes = 0, []
     for n, budget in ((n_sub, int(opts["sub_iter"])), (mid_size(N, H, opts),
                                                        int(opts["mid_iter"]))):
@@ -556,6 +600,47 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0):
         W, done = pt.W, done + it
         notes.append(f"{it} L-BFGS iterations on {n} of {N} vertices")
     return W, done, ", " + ", then ".join(notes)
+
+
+def _chunk_phase(W, vb, Y, opts, deadline, tail, order, n):
+    """L-BFGS on disjoint chunks of ``n`` vertices in turn (consecutive runs of the random
+    ``order``), ``chunk_every`` iterations on each, up to ``chunk_iter`` in all: the flat
+    (12P, H), the iterations done and a note for the message.
+
+    A fixed subsample pulls the flat towards its own optimum, which on long
+    sequences the iterations on all vertices could not undo (TUNING.md);
+    chunks taken in turn do not favour any, so they can be smaller. The
+    L-BFGS memory starts afresh on each chunk (its curvature pairs were
+    measured on another one). Each chunk's products run in
+    :data:`~hsis_nlp.flat_data.PARTS` parts: a chunk is large when this
+    phase runs.
+    """
+    N, H = vb.shape[0], W.shape[1]
+    every, budget = int(opts["chunk_every"]), int(opts["chunk_iter"])
+    count = N // n
+    W = orthonormal_flat(W)
+    it = used = 0
+    while it < budget:
+        idx = np.sort(order[(used % count) * n:(used % count + 1) * n])
+        used += 1
+        sub = FlatData(vb[idx], Y[idx], parts=PARTS)
+        pt = _Point(W, sub, tail=tail * n / N)
+        memory, stop = [], False
+        for _ in range(min(every, budget - it)):
+            if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
+                stop = True
+                break
+            try:
+                pt, memory, _ = _lbfgs_step(pt, sub, memory, int(opts["memory"]))
+            except _Stop:
+                stop = True
+                break
+            it += 1
+        W = pt.W
+        if stop:
+            break
+    return W, it, (f", {it} L-BFGS iterations on {min(used, count)} chunks of {n} of {N} "
+                   f"vertices in turn ({every} on each)")
 
 
 def _lbfgs_step(pt, data, memory, m):
