@@ -247,7 +247,7 @@ def skin_options(**given):
     return opts
 
 
-def flat_options(options, n_vertices=None, handles=None):
+def flat_options(options, n_vertices=None, handles=None, columns=None):
     """The closest flat's back-end options: :data:`FLAT_DEFAULTS` under the user's.
 
     A K-sparse rigid rig (``rigid`` with ``max_influences``) starts its
@@ -255,9 +255,9 @@ def flat_options(options, n_vertices=None, handles=None):
     (:data:`RIGID_FLAT_DEFAULTS`): those rigs had lower E_RMS, in less time,
     than from the dense default's. With ``n_vertices`` and ``handles``, varpro's default
     ``max_iter`` is :data:`VARPRO_MAX_ITER_AFTER_MID` where its phase on half
-    the vertices runs (:func:`~hsis_nlp.backends.varpro.mid_size`), or would run but for
-    the chunks taken in turn that replace it on large data
-    (:func:`~hsis_nlp.backends.varpro.chunk_size`).
+    the vertices runs (:func:`~hsis_nlp.backends.varpro.mid_size`) or, with the poses'
+    ``columns`` (3P), the chunks taken in turn that replace it on large data
+    (:func:`~hsis_nlp.backends.varpro.chunk_count`).
     """
     base = options.flat_solver.partition(":")[0]
     shippable_rigid = options.rigid and options.max_influences is not None
@@ -266,9 +266,12 @@ def flat_options(options, n_vertices=None, handles=None):
     opts = {**FLAT_DEFAULTS.get(base, {}), **rigid, **given}
     if base == "varpro" and n_vertices is not None and handles is not None \
             and "max_iter" not in given:
-        from .backends.varpro import check_options as varpro_options, mid_size
+        from .backends.varpro import check_options as varpro_options, chunk_count, mid_size
 
-        if mid_size(int(n_vertices), int(handles), varpro_options(opts)):
+        vo = varpro_options(opts)
+        if mid_size(int(n_vertices), int(handles), vo) or (
+                columns is not None and chunk_count(int(n_vertices), int(handles),
+                                                    int(columns), vo)):
             opts["max_iter"] = VARPRO_MAX_ITER_AFTER_MID
     return opts
 
@@ -442,7 +445,7 @@ def closest_flat_stage(values, options, log):
     flat = closest_flat_problem(inp.rest_n, inp.poses_n, inp.H,
                                 initial_flat(values["per_vertex"], inp.H))
     base = options.flat_solver.partition(":")[0]
-    fopts = flat_options(options, inp.rest.shape[0], inp.H)
+    fopts = flat_options(options, inp.rest.shape[0], inp.H, 3 * inp.poses.shape[0])
     if base == "alternating":
         # the sweeps of the default schedule (see backends/alternating): a warm-up on a
         # subsample of the vertices, whose E_RMS is the subsample's (said so), then full ones
@@ -463,16 +466,16 @@ def closest_flat_stage(values, options, log):
             log.count("closest flat", it, total, f"E_RMS ~ {inp.e_rms(E):.4f} {where}")
         res = solve(flat, options.flat_solver, fopts, callback=cb)
     elif base == "varpro":
-        from .backends.varpro import check_options as varpro_options, chunk_size, mid_size, \
+        from .backends.varpro import check_options as varpro_options, chunk_count, mid_size, \
             subsample_size
         vo = varpro_options(fopts)
         N = inp.rest.shape[0]
         n_sub = int(round(float(vo["als_warmup_fraction"]) * N))
-        n_chunk = chunk_size(N, inp.H, 3 * inp.poses.shape[0], vo)
-        if n_chunk:
+        n_chunks = chunk_count(N, inp.H, 3 * inp.poses.shape[0], vo)
+        if n_chunks:
             start = (f"{vo['als_warmup_iter']} ALS sweeps on {n_sub} of the {N} vertices, up "
-                     f"to {vo['chunk_iter']} L-BFGS iterations on chunks of {n_chunk} "
-                     f"vertices in turn ({vo['chunk_every']} on each)")
+                     f"to {vo['chunk_iter']} L-BFGS iterations on {n_chunks} chunks of about "
+                     f"{N // n_chunks} vertices in turn ({vo['chunk_every']} on each)")
         elif subsample_size(N, inp.H, vo):
             n_mid = mid_size(N, inp.H, vo)
             start = (f"{vo['als_warmup_iter']} ALS sweeps and up to {vo['sub_iter']} L-BFGS "
@@ -1027,7 +1030,7 @@ def _report(inputs, opts, entries, log, ev, seconds):
     P, N, _ = inputs.poses.shape
     # solver internals under their stage
     if "closest_flat" in entries:
-        entries["closest_flat"]["solver_options"] = flat_options(opts, N, inputs.H)
+        entries["closest_flat"]["solver_options"] = flat_options(opts, N, inputs.H, 3 * P)
     if "mves" in entries:
         entries["mves"]["solver_options"] = {
             "ipopt": {**MVES_IPOPT, **(opts.mves_options or {})},

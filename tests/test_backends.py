@@ -442,50 +442,60 @@ def test_varpro_mid_phase_runs_on_twice_the_subsample_and_reports_it(creature_fl
 def test_varpro_chunks_in_turn_replace_the_subsample_phases_on_large_data(creature_flat,
                                                                          monkeypatch):
     from hsis_nlp.backends import varpro
-    from hsis_nlp.backends.varpro import check_options, chunk_size
+    from hsis_nlp.backends.varpro import check_options, chunk_count
 
     columns = creature_flat.structure.Y.shape[1]  # 3P
     base = {"tol": 1e-10, "warmup_min_vertices": 200, "sub_iter": 60, "mid_iter": 40,
             "max_iter": 5, "chunk_fraction": 0.1, "chunk_every": 7, "chunk_iter": 30}
-    # the quarter (666 vertices) holds 666 x 3P values: at that many the chunks run
-    assert chunk_size(2663, 6, columns, check_options({**base, "chunk_values": 666 * columns}))\
-        == 266
-    assert chunk_size(2663, 6, columns, check_options({**base, "chunk_values": 667 * columns}))\
+    # the quarter (666 vertices) holds 666 x 3P values: from that many on the chunks run
+    assert chunk_count(2663, 6, columns, check_options({**base, "chunk_values": 666 * columns}))\
+        == 10
+    assert chunk_count(2663, 6, columns, check_options({**base, "chunk_values": 667 * columns}))\
         == 0
-    assert chunk_size(2663, 6, columns, check_options({**base, "chunk_values": 0})) == 0
-    # a tenth below the minimum: chunks of the minimum; two of them must fit
-    assert chunk_size(2663, 6, 1, check_options({**base, "warmup_min_vertices": 600,
-                                                 "chunk_values": 1})) == 600
-    assert chunk_size(2663, 6, 1, check_options({**base, "warmup_min_vertices": 600,
-                                                 "chunk_values": 1,
-                                                 "chunk_fraction": 0.6})) == 0
+    assert chunk_count(2663, 6, columns, check_options({**base, "chunk_values": 0})) == 0
+    assert chunk_count(2663, 6, columns, check_options({**base, "chunk_values": 1,
+                                                        "chunk_iter": 0})) == 0
+    # fewer chunks where a tenth is below the minimum; two must fit
+    assert chunk_count(2663, 6, 1, check_options({**base, "warmup_min_vertices": 600,
+                                                  "chunk_values": 1})) == 4
+    assert chunk_count(2663, 6, 1, check_options({**base, "warmup_min_vertices": 600,
+                                                  "chunk_values": 1,
+                                                  "chunk_fraction": 0.7})) == 0
     seen = []
     real = varpro.FlatData
 
     def recording(vb, Y, constants=None, parts=None):
         data = real(vb, Y, constants, parts)
-        seen.append((vb.copy(), len(data.parts)))
+        if vb.shape[0] < 2663:  # a chunk (the others are all the vertices)
+            seen.append(({tuple(r) for r in np.column_stack([vb, Y])}, len(data.parts)))
         return data
     monkeypatch.setattr(varpro, "FlatData", recording)
-    chunked = solve(creature_flat, "varpro", {**base, "chunk_values": 1})
+    chunked = solve(creature_flat, "varpro", {**base, "chunk_values": 1, "chunk_iter": 100})
     monkeypatch.setattr(varpro, "FlatData", real)
-    # 30 iterations, 7 on each chunk: five chunks, and no phase on half the vertices
-    assert ("30 L-BFGS iterations on 5 chunks of 266 of 2663 vertices in turn (7 on each)"
-            in chunked.message), chunked.message
+    # 100 iterations, 7 on each chunk: 15 turns over the 10 chunks, no phase on the half
+    assert ("100 L-BFGS iterations on 10 chunks of 266-267 of 2663 vertices in turn (at most "
+            "7 on each)") in chunked.message, chunked.message
     assert "1332" not in chunked.message and chunked.iterations == 5
-    # on so small a problem the chunks' flat may fit all vertices worse than the ALS start
-    # did (it does here): then the start is kept, as for the quarter's phase
+    assert len(seen) == 15
+    rows = [r for r, _ in seen]
+    assert all(rows[j] == rows[j + 10] for j in range(5))  # the same ten again, in order
+    assert all(not (a & b) for i, a in enumerate(rows[:10]) for b in rows[i + 1:10])
+    assert sum(len(r) for r in rows[:10]) == 2663  # they cover the vertices
+    assert all(n == 1 for _, n in seen)  # below 2 x MIN_PART_VERTICES: one part each
+    # on so small a problem the chunks' flat fits all vertices worse than the ALS start
+    # did: it is dropped, and the run goes on from the start as without any phase
+    assert "(not kept: no lower on all vertices)" in chunked.message
     without = solve(creature_flat, "varpro", {**base, "sub_iter": 0, "mid_iter": 0})
-    assert chunked.objective <= without.objective
-    chunks = [(vb, n) for vb, n in seen if vb.shape[0] == 266]
-    assert len(chunks) == 5 and all(n == 2 for _, n in chunks)  # each in two parts
-    rows = [{tuple(r) for r in vb} for vb, _ in chunks]
-    assert all(len(r) == 266 for r in rows)
-    assert all(not (a & b) for i, a in enumerate(rows) for b in rows[i + 1:])  # disjoint
-    # below the size: the quarter and the half as before
+    assert chunked.objective == without.objective
+    # a time limit ends the phase before its first step: no iterations on chunks
+    late = solve(creature_flat, "varpro", {**base, "chunk_values": 1, "max_time": 0.0})
+    assert "0 L-BFGS iterations on 10 chunks" in late.message
+    # below the size: the quarter and the half, as without chunks to the bit
     plain = solve(creature_flat, "varpro", {**base, "chunk_values": 10 ** 9})
     assert ("60 L-BFGS iterations on 666 of 2663 vertices, then 40 L-BFGS iterations on "
             "1332 of 2663 vertices") in plain.message and "chunks" not in plain.message
+    off = solve(creature_flat, "varpro", {**base, "chunk_values": 0})
+    assert np.array_equal(plain.x, off.x) and plain.message == off.message
     for bad, match in (({"chunk_fraction": 1.0}, "chunk_fraction must be in"),
                        ({"chunk_fraction": 0}, "chunk_fraction must be in"),
                        ({"chunk_every": 0}, "chunk_every must be >= 1"),

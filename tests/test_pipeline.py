@@ -107,19 +107,26 @@ def test_varpro_default_iterations_on_all_vertices_follow_the_phases_that_ran():
 
 
 def test_varpro_chunks_in_turn_on_long_sequences_and_large_meshes_only():
-    from hsis_nlp.backends.varpro import check_options, chunk_size, mid_size
+    from hsis_nlp.backends.varpro import check_options, chunk_count, mid_size
 
-    vo = check_options(pipeline.flat_options(pipeline.skin_options(handles=20)))
-    # the shared animations' quarters hold far fewer values than CHUNK's threshold:
+    opts = pipeline.skin_options(handles=20)
+    vo = check_options(pipeline.flat_options(opts))
+    # the shared animations' quarters hold far fewer values than the threshold:
     # cat-poses (7207 vertices, 9 poses) and horse-gallop (8431, 48) keep their phases
-    assert chunk_size(7207, 20, 27, vo) == 0 and mid_size(7207, 20, vo) == 3604
-    assert chunk_size(8431, 20, 144, vo) == 0
-    # 10,069 vertices x 400 poses and 40,892 x 50: a tenth of the vertices per chunk
-    assert chunk_size(10069, 20, 1200, vo) == 1007
-    assert chunk_size(40892, 20, 150, vo) == 4089
-    # and after them the same 30 iterations on all vertices as after the half
-    assert pipeline.flat_options(pipeline.skin_options(handles=20), 10069, 20)["max_iter"] \
+    assert chunk_count(7207, 20, 27, vo) == 0 and mid_size(7207, 20, vo) == 3604
+    assert chunk_count(8431, 20, 144, vo) == 0
+    # 10,069 vertices x 400 poses and 40,892 x 50: ten chunks; 5094 x 400: five of 1000+
+    assert chunk_count(10069, 20, 1200, vo) == 10 and chunk_count(40892, 20, 150, vo) == 10
+    assert chunk_count(5094, 10, 1200, vo) == 5
+    # after the chunks, 30 iterations on all vertices, as after the half; with no half
+    # (mid_iter=0) too, since the chunks replace it
+    assert pipeline.flat_options(opts, 10069, 20, 1200)["max_iter"] \
         == pipeline.VARPRO_MAX_ITER_AFTER_MID
+    no_mid = pipeline.skin_options(handles=20, flat_options={"mid_iter": 0})
+    assert pipeline.flat_options(no_mid, 10069, 20, 1200)["max_iter"] \
+        == pipeline.VARPRO_MAX_ITER_AFTER_MID
+    assert pipeline.flat_options(no_mid, 7207, 20, 27)["max_iter"] \
+        == pipeline.FLAT_DEFAULTS["varpro"]["max_iter"]
 
 
 def test_varpro_flat_reports_its_convergence(small):

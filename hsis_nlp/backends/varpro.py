@@ -55,7 +55,7 @@ holds it, before the iterations on every vertex. Where that subsample holds
 at least ``chunk_values`` values of the poses, up to ``chunk_iter`` L-BFGS
 iterations on disjoint chunks of ``chunk_fraction`` of the vertices, taken
 in turn, replace those two phases: no fixed sample's own optimum pulls the
-flat, so the samples can be smaller (:func:`chunk_size`). Every phase works on the
+flat, so the samples can be smaller (:func:`chunk_count`). Every phase works on the
 data's principal coordinates when some directions of the poses hold
 almost none of the energy (``principal_rtol``,
 :func:`~hsis_nlp.bilinear.principal_coordinates`), and the result is
@@ -69,7 +69,7 @@ import numpy as np
 
 from ..bilinear import PRINCIPAL_ACCEPT, PRINCIPAL_RTOL, _augmented_gram, _flat_solve, \
     _kron_rows, _normal_terms, _packed_layout, _packed_schur_solve
-from ..flat_data import PARTS, FlatData, total_energy
+from ..flat_data import MIN_PART_VERTICES, PARTS, FlatData, total_energy
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
@@ -385,10 +385,10 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     :func:`mid_size`),
     ``chunk_values`` / ``chunk_fraction`` / ``chunk_every`` / ``chunk_iter``
     (when the subsample holds at least ``chunk_values`` values of the poses,
-    vertices x 3P, instead of those two phases: ``chunk_iter`` L-BFGS
-    iterations on disjoint chunks of ``chunk_fraction`` of the vertices in
-    turn, ``chunk_every`` on each; see :func:`chunk_size`; 0 values for
-    never),
+    vertices x 3P, instead of those two phases: up to ``chunk_iter`` L-BFGS
+    iterations on disjoint chunks of about ``chunk_fraction`` of the vertices
+    that together hold them all, ``chunk_every`` on each in turn; see
+    :func:`chunk_count`; ``chunk_values=0`` or ``chunk_iter=0`` for never),
     ``cg_max_iter``, ``cg_tol``, ``lambda_init`` (Gauss-Newton),
     ``principal_rtol`` (every phase on the data's principal coordinates,
     :func:`~hsis_nlp.bilinear.principal_coordinates`, dropping directions
@@ -531,27 +531,29 @@ def mid_size(N, H, opts):
     return 2 * n_sub
 
 
-def chunk_size(N, H, columns, opts):
-    """Vertices of each chunk of the rotating subsample phase, 0 when it does not run.
+def chunk_count(N, H, columns, opts):
+    """How many chunks the rotating subsample phase splits the vertices into, 0 when it
+    does not run.
 
     It runs instead of the phases on the subsample and on twice as many
-    vertices when the subsample (:func:`subsample_size`) holds at least
-    ``chunk_values`` values of the poses (its vertices x ``columns``, the
-    data's 3P): there a point's products, not its fixed costs, take the
-    time, so smaller samples make cheaper iterations. A chunk has
-    ``chunk_fraction`` of the ``N`` vertices, at least
-    ``warmup_min_vertices`` and 4H; at least two must fit.
+    vertices when the subsample (:func:`subsample_size`: L-BFGS with
+    ``sub_iter > 0``) holds at least ``chunk_values`` values of the poses
+    (its vertices x ``columns``, the data's 3P), and ``chunk_iter > 0``:
+    there a point's products, not its fixed costs, take the time, so
+    smaller samples make cheaper iterations. The ``N`` vertices split into
+    ``round(1 / chunk_fraction)`` chunks of (nearly) equal size, fewer where
+    a chunk would have fewer than ``warmup_min_vertices`` or 4H; at least two.
     """
     n_sub = subsample_size(N, H, opts)
     limit = int(opts["chunk_values"])
     if not n_sub or limit <= 0 or int(opts["chunk_iter"]) <= 0 or n_sub * columns < limit:
         return 0
-    n = max(int(round(float(opts["chunk_fraction"]) * N)), int(opts["warmup_min_vertices"]),
-            4 * H)
-    return n if 2 * n <= N else 0
+    count = min(int(round(1.0 / float(opts["chunk_fraction"]))),
+                N // max(int(opts["warmup_min_vertices"]), 4 * H, 1))
+    return count if count >= 2 else 0
 
 
-def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0, columns=None):
+def _subsample_phase(W, vb, Y, opts, deadline, tail, columns):
     """L-BFGS on the ALS warm-up's vertex subsample from ``W``, then on one twice its size:
     the flat (12P, H), the iterations done and a note for the message ("" when the phase
     did not run).
@@ -568,8 +570,8 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0, columns=None):
     problem's, and a larger sample moves towards it at half the cost of
     the full iterations (TUNING.md).
 
-    With :func:`chunk_size` of ``columns`` (default ``Y``'s) above 0, the
-    iterations go to :func:`_chunk_phase` instead.
+    With :func:`chunk_count` of ``columns`` (the data's 3P, whatever columns
+    ``Y`` has) above 0, the iterations go to :func:`_chunk_phase` instead.
     """
     N = vb.shape[0]
     H = W.shape[1]
@@ -577,9 +579,9 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0, columns=None):
     if not n_sub:
         return W, 0, ""
     order = np.random.default_rng(int(opts["seed"])).permutation(N)
-    n_chunk = chunk_size(N, H, Y.shape[1] if columns is None else columns, opts)
-    if n_chunk:
-        return _chunk_phase(W, vb, Y, opts, deadline, tail, order, n_chunk)
+    count = chunk_count(N, H, columns, opts)
+    if count:
+        return _chunk_phase(W, vb, Y, opts, deadline, tail, np.array_split(order, count))
     done, notes = 0, []
     for n, budget in ((n_sub, int(opts["sub_iter"])), (mid_size(N, H, opts),
                                                        int(opts["mid_iter"]))):
@@ -602,30 +604,33 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail=0.0, columns=None):
     return W, done, ", " + ", then ".join(notes)
 
 
-def _chunk_phase(W, vb, Y, opts, deadline, tail, order, n):
-    """L-BFGS on disjoint chunks of ``n`` vertices in turn (consecutive runs of the random
-    ``order``), ``chunk_every`` iterations on each, up to ``chunk_iter`` in all: the flat
+def _chunk_phase(W, vb, Y, opts, deadline, tail, chunks):
+    """L-BFGS on the ``chunks`` of the vertices (index arrays that cover them once) in
+    turn, ``chunk_every`` iterations on each, up to ``chunk_iter`` in all: the flat
     (12P, H), the iterations done and a note for the message.
 
     A fixed subsample pulls the flat towards its own optimum, which on long
     sequences the iterations on all vertices could not undo (TUNING.md);
     chunks taken in turn do not favour any, so they can be smaller. The
     L-BFGS memory starts afresh on each chunk (its curvature pairs were
-    measured on another one). Each chunk's products run in
-    :data:`~hsis_nlp.flat_data.PARTS` parts: a chunk is large when this
-    phase runs.
+    measured on another one). A chunk of at least
+    :data:`~hsis_nlp.flat_data.PARTS` x ``MIN_PART_VERTICES`` vertices runs
+    its products in that many parts: a chunk is large when this phase runs
+    (TUNING.md). The phase ends early as the subsample's does: its
+    optimality below ``tol``, the time limit, or a line search that fails.
     """
-    N, H = vb.shape[0], W.shape[1]
+    N = vb.shape[0]
     every, budget = int(opts["chunk_every"]), int(opts["chunk_iter"])
-    count = N // n
     W = orthonormal_flat(W)
-    it = used = 0
-    while it < budget:
-        idx = np.sort(order[(used % count) * n:(used % count + 1) * n])
-        used += 1
-        sub = FlatData(vb[idx], Y[idx], parts=PARTS)
-        pt = _Point(W, sub, tail=tail * n / N)
-        memory, stop = [], False
+    it = turn = 0
+    stop = False
+    while it < budget and not stop:
+        idx = np.sort(chunks[turn % len(chunks)])
+        turn += 1
+        parts = PARTS if idx.size >= PARTS * MIN_PART_VERTICES else None
+        sub = FlatData(vb[idx], Y[idx], parts=parts)
+        pt = _Point(W, sub, tail=tail * idx.size / N)
+        memory = []
         for _ in range(min(every, budget - it)):
             if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
                 stop = True
@@ -637,10 +642,10 @@ def _chunk_phase(W, vb, Y, opts, deadline, tail, order, n):
                 break
             it += 1
         W = pt.W
-        if stop:
-            break
-    return W, it, (f", {it} L-BFGS iterations on {min(used, count)} chunks of {n} of {N} "
-                   f"vertices in turn ({every} on each)")
+    sizes = sorted({c.size for c in chunks})
+    size = str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}-{sizes[-1]}"
+    return W, it, (f", {it} L-BFGS iterations on {len(chunks)} chunks of {size} of {N} "
+                   f"vertices in turn (at most {every} on each)")
 
 
 def _lbfgs_step(pt, data, memory, m):
