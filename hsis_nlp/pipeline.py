@@ -61,8 +61,8 @@ FLAT_DEFAULTS = {
     # quarter of the vertices), 200 on half of them, then up to 120 on every vertex (30
     # after those on half, VARPRO_MAX_ITER_AFTER_MID) unless it converges first (tol on
     # the optimality measure); where that quarter holds at least 1.3 M values of the
-    # poses (vertices x 3P), 1200 on tenths of the vertices in turn instead of those on
-    # the quarter and the half (see TUNING.md)
+    # poses (vertices x 3P), 1200 on ten chunks of the vertices in turn instead of those
+    # on the quarter and the half, then the same 30 on every vertex (see TUNING.md)
     "varpro": {"max_time": 60.0, "max_iter": 120, "sub_iter": 600, "mid_iter": 200,
                "chunk_values": 1_300_000},
 }

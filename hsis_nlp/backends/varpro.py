@@ -589,16 +589,8 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail, columns):
             continue
         idx = np.sort(order[:n])
         sub = FlatData(vb[idx], Y[idx])
-        pt = _Point(orthonormal_flat(W), sub, tail=tail * n / N)
-        memory, it = [], 0
-        for it in range(1, budget + 1):
-            if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
-                it -= 1
-                break
-            try:
-                pt, memory, _ = _lbfgs_step(pt, sub, memory, int(opts["memory"]))
-            except _Stop:
-                break
+        pt, it, _ = _lbfgs_run(_Point(orthonormal_flat(W), sub, tail=tail * n / N), sub,
+                               budget, opts, deadline)
         W, done = pt.W, done + it
         notes.append(f"{it} L-BFGS iterations on {n} of {N} vertices")
     return W, done, ", " + ", then ".join(notes)
@@ -629,23 +621,30 @@ def _chunk_phase(W, vb, Y, opts, deadline, tail, chunks):
         turn += 1
         parts = PARTS if idx.size >= PARTS * MIN_PART_VERTICES else None
         sub = FlatData(vb[idx], Y[idx], parts=parts)
-        pt = _Point(W, sub, tail=tail * idx.size / N)
-        memory = []
-        for _ in range(min(every, budget - it)):
-            if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
-                stop = True
-                break
-            try:
-                pt, memory, _ = _lbfgs_step(pt, sub, memory, int(opts["memory"]))
-            except _Stop:
-                stop = True
-                break
-            it += 1
+        pt, done, stop = _lbfgs_run(_Point(W, sub, tail=tail * idx.size / N), sub,
+                                    min(every, budget - it), opts, deadline)
+        it += done
         W = pt.W
     sizes = sorted({c.size for c in chunks})
     size = str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}-{sizes[-1]}"
     return W, it, (f", {it} L-BFGS iterations on {len(chunks)} chunks of {size} of {N} "
                    f"vertices in turn (at most {every} on each)")
+
+
+def _lbfgs_run(pt, data, budget, opts, deadline):
+    """Up to ``budget`` L-BFGS iterations from ``pt`` on ``data`` (FlatData), the memory
+    starting empty: the last point, the iterations done and whether the run ended early
+    (its optimality below ``tol``, the time limit, or a line search that failed)."""
+    memory, done = [], 0
+    for _ in range(budget):
+        if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
+            return pt, done, True
+        try:
+            pt, memory, _ = _lbfgs_step(pt, data, memory, int(opts["memory"]))
+        except _Stop:
+            return pt, done, True
+        done += 1
+    return pt, done, False
 
 
 def _lbfgs_step(pt, data, memory, m):
