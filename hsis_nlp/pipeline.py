@@ -66,8 +66,9 @@ FLAT_DEFAULTS = {
     "varpro": {"max_time": 60.0, "max_iter": 120, "sub_iter": 600, "mid_iter": 200,
                "chunk_values": 1_300_000},
 }
-#: varpro's iterations on every vertex after those on half of them (unless the user sets
-#: max_iter): a mesh too small for the subsamples gets FLAT_DEFAULTS' 120
+#: varpro's iterations on every vertex after those on half of them, or on the chunks that
+#: replace them on large data (unless the user sets max_iter): a mesh too small for the
+#: subsamples gets FLAT_DEFAULTS' 120
 VARPRO_MAX_ITER_AFTER_MID = 30
 #: the closest flat's back-end of a dense rig: variable projection (a lower flat than ALS
 #: in the same time on every shared case, results/flat-benchmark.md); of a K-sparse or

@@ -473,8 +473,8 @@ def test_varpro_chunks_in_turn_replace_the_subsample_phases_on_large_data(creatu
     chunked = solve(creature_flat, "varpro", {**base, "chunk_values": 1, "chunk_iter": 100})
     monkeypatch.setattr(varpro, "FlatData", real)
     # 100 iterations, 7 on each chunk: 15 turns over the 10 chunks, no phase on the half
-    assert ("100 L-BFGS iterations on 10 chunks of 266-267 of 2663 vertices in turn (at most "
-            "7 on each)") in chunked.message, chunked.message
+    assert ("100 L-BFGS iterations on 10 of 10 chunks of 266-267 of 2663 vertices in turn "
+            "(at most 7 on each)") in chunked.message, chunked.message
     assert "1332" not in chunked.message and chunked.iterations == 5
     assert len(seen) == 15
     rows = [r for r, _ in seen]
@@ -489,13 +489,23 @@ def test_varpro_chunks_in_turn_replace_the_subsample_phases_on_large_data(creatu
     assert chunked.objective == without.objective
     # a time limit ends the phase before its first step: no iterations on chunks
     late = solve(creature_flat, "varpro", {**base, "chunk_values": 1, "max_time": 0.0})
-    assert "0 L-BFGS iterations on 10 chunks" in late.message
-    # below the size: the quarter and the half, as without chunks to the bit
+    assert "0 L-BFGS iterations on 0 of 10 chunks" in late.message
+    # 30 iterations, 7 on each: five of the ten chunks
+    short = solve(creature_flat, "varpro", {**base, "chunk_values": 1})
+    assert "30 L-BFGS iterations on 5 of 10 chunks" in short.message
+    # chunks of at least 2 x MIN_PART_VERTICES vertices run in two parts
+    seen.clear()
+    monkeypatch.setattr(varpro, "FlatData", recording)
+    halves = solve(creature_flat, "varpro", {**base, "chunk_values": 1, "chunk_fraction": 0.5})
+    monkeypatch.setattr(varpro, "FlatData", real)
+    assert "on 2 of 2 chunks of 1331-1332 of 2663" in halves.message
+    assert seen and all(n == 2 for _, n in seen)
+    # below the size: the quarter and the half, as without chunks
     plain = solve(creature_flat, "varpro", {**base, "chunk_values": 10 ** 9})
     assert ("60 L-BFGS iterations on 666 of 2663 vertices, then 40 L-BFGS iterations on "
             "1332 of 2663 vertices") in plain.message and "chunks" not in plain.message
-    off = solve(creature_flat, "varpro", {**base, "chunk_values": 0})
-    assert np.array_equal(plain.x, off.x) and plain.message == off.message
+    off = solve(creature_flat, "varpro", {**base, "chunk_values": 0})  # 0: never chunks
+    assert "chunks" not in off.message and "then 40 L-BFGS iterations on 1332" in off.message
     for bad, match in (({"chunk_fraction": 1.0}, "chunk_fraction must be in"),
                        ({"chunk_fraction": 0}, "chunk_fraction must be in"),
                        ({"chunk_every": 0}, "chunk_every must be >= 1"),

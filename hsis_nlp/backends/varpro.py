@@ -53,7 +53,8 @@ iterations on the same subsample, each costing about that fraction of a
 full one, and up to ``mid_iter`` on a subsample twice that size which
 holds it, before the iterations on every vertex. Where that subsample holds
 at least ``chunk_values`` values of the poses, up to ``chunk_iter`` L-BFGS
-iterations on disjoint chunks of ``chunk_fraction`` of the vertices, taken
+iterations on disjoint chunks of about ``chunk_fraction`` of the vertices
+that together hold them all (fewer where a chunk would be too small), taken
 in turn, replace those two phases: no fixed sample's own optimum pulls the
 flat, so the samples can be smaller (:func:`chunk_count`). Every phase works on the
 data's principal coordinates when some directions of the poses hold
@@ -607,28 +608,32 @@ def _chunk_phase(W, vb, Y, opts, deadline, tail, chunks):
     L-BFGS memory starts afresh on each chunk (its curvature pairs were
     measured on another one). A chunk of at least
     :data:`~hsis_nlp.flat_data.PARTS` x ``MIN_PART_VERTICES`` vertices runs
-    its products in that many parts: a chunk is large when this phase runs
-    (TUNING.md). The phase ends early as the subsample's does: its
-    optimality below ``tol``, the time limit, or a line search that fails.
+    its products in that many parts, below the size from which the vertices
+    of a flat problem are split otherwise: there they gained (TUNING.md). The
+    phase ends early as the subsample's does: its optimality below ``tol``,
+    the time limit, or a line search that fails.
     """
     N = vb.shape[0]
     every, budget = int(opts["chunk_every"]), int(opts["chunk_iter"])
     W = orthonormal_flat(W)
     it = turn = 0
     stop = False
+    visited = set()
     while it < budget and not stop:
         idx = np.sort(chunks[turn % len(chunks)])
-        turn += 1
         parts = PARTS if idx.size >= PARTS * MIN_PART_VERTICES else None
         sub = FlatData(vb[idx], Y[idx], parts=parts)
         pt, done, stop = _lbfgs_run(_Point(W, sub, tail=tail * idx.size / N), sub,
                                     min(every, budget - it), opts, deadline)
         it += done
+        if done:
+            visited.add(turn % len(chunks))
+        turn += 1
         W = pt.W
     sizes = sorted({c.size for c in chunks})
     size = str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}-{sizes[-1]}"
-    return W, it, (f", {it} L-BFGS iterations on {len(chunks)} chunks of {size} of {N} "
-                   f"vertices in turn (at most {every} on each)")
+    return W, it, (f", {it} L-BFGS iterations on {len(visited)} of {len(chunks)} chunks of "
+                   f"{size} of {N} vertices in turn (at most {every} on each)")
 
 
 def _lbfgs_run(pt, data, budget, opts, deadline):
