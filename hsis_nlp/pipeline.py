@@ -492,7 +492,10 @@ def closest_flat_stage(values, options, log):
 
         def cb(it, E):
             log.count("closest flat", it, int(vo["max_iter"]), f"E_RMS ~ {inp.e_rms(E):.4f}")
-        res = solve(flat, options.flat_solver, fopts, callback=cb)
+
+        def phase(done, total, E, where):  # the sample's E_RMS, an estimate of all's
+            log.count("closest flat", done, total, f"E_RMS ~ {inp.e_rms(E):.4f} {where}")
+        res = solve(flat, options.flat_solver, fopts, callback=cb, phase_callback=phase)
     else:
         log.say("closest flat", f"{options.flat_solver} on {flat.n} variables ...")
         res = solve(flat, options.flat_solver, fopts)

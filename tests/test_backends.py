@@ -514,6 +514,26 @@ def test_varpro_chunks_in_turn_replace_the_subsample_phases_on_large_data(creatu
             solve(creature_flat, "varpro", bad)
 
 
+def test_varpro_reports_each_iteration_of_its_subsample_and_chunk_phases(creature_flat):
+    base = {"tol": 1e-10, "warmup_min_vertices": 200, "sub_iter": 60, "mid_iter": 40,
+            "max_iter": 5, "chunk_every": 7, "chunk_iter": 30}
+    calls, full = [], []
+    r = solve(creature_flat, "varpro", base, phase_callback=lambda *a: calls.append(a),
+              callback=lambda it, E: full.append(it))
+    # 60 on the quarter, then 40 on the half: one call each, counted over both phases
+    assert [c[0] for c in calls] == list(range(1, 101)) and {c[1] for c in calls} == {100}
+    assert {c[3] for c in calls[:60]} == {"on 666 of 2663 vertices"}
+    assert {c[3] for c in calls[60:]} == {"on 1332 of 2663 vertices"}
+    # the sample's energy scaled to all the vertices: the size of the whole problem's
+    assert all(0.5 * r.objective < c[2] < 2.0 * r.history[0][1] for c in calls)
+    assert full == list(range(1, r.iterations + 1))  # the full iterations as before
+    calls.clear()
+    solve(creature_flat, "varpro", {**base, "chunk_values": 1},
+          phase_callback=lambda *a: calls.append(a))
+    assert [c[0] for c in calls] == list(range(1, 31)) and {c[1] for c in calls} == {30}
+    assert {c[3] for c in calls} == {"on chunks of 266-267 of 2663 vertices in turn"}
+
+
 def test_varpro_skips_a_subsample_too_small_for_its_als_matrix():
     # N = 92, H = 3: a tenth is 9 vertices, fewer than 4H (its S would be singular); with no
     # minimum set the phase must still not run (nor crash), and the record says what ran

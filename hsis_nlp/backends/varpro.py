@@ -368,7 +368,7 @@ class _Run:
                 self.status, self.message = Status.NUMERICAL_TROUBLE, str(stop)
 
 
-def solve(problem, options=None, x0=None, algorithm=None, callback=None):
+def solve(problem, options=None, x0=None, algorithm=None, callback=None, phase_callback=None):
     """Variable projection on a problem with the ``flat_bilinear_lsq`` structure.
 
     Options (:data:`DEFAULTS`): ``method`` (``"lbfgs"`` or
@@ -397,7 +397,11 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     go on with all the data once that energy is more than
     :data:`~hsis_nlp.bilinear.PRINCIPAL_ACCEPT` of the energy reached, and
     the result is judged there; 0 for none).
-    ``callback(iteration, energy)`` after every iteration.
+    ``callback(iteration, energy)`` after every iteration on all vertices;
+    ``phase_callback(done, total, energy, where)`` after every L-BFGS
+    iteration of the subsample or chunk phases before them: ``done`` of at
+    most ``total`` iterations, the sample's energy scaled to all the
+    vertices (times N / its vertices: an estimate) and what they run on.
     """
     if not accepts(problem):
         raise SolverError(
@@ -445,7 +449,7 @@ def solve(problem, options=None, x0=None, algorithm=None, callback=None):
     sub_note = ""
     if not gn:
         Ws, n_sub_it, sub_note = _subsample_phase(W, vb, work.Y, opts, deadline, tail,
-                                                  columns=Y.shape[1])
+                                                  columns=Y.shape[1], report=phase_callback)
         if n_sub_it:  # kept only if it helped the whole problem
             Ws = orthonormal_flat(Ws)
             at_sub, start = _solved(Ws, work, tail=tail), _solved(W, work, tail=tail)
@@ -554,7 +558,7 @@ def chunk_count(N, H, columns, opts):
     return count if count >= 2 else 0
 
 
-def _subsample_phase(W, vb, Y, opts, deadline, tail, columns):
+def _subsample_phase(W, vb, Y, opts, deadline, tail, columns, report=None):
     """L-BFGS on the ALS warm-up's vertex subsample from ``W``, then on one twice its size:
     the flat (12P, H), the iterations done and a note for the message ("" when the phase
     did not run).
@@ -573,6 +577,7 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail, columns):
 
     With :func:`chunk_count` of ``columns`` (the data's 3P, whatever columns
     ``Y`` has) above 0, the iterations go to :func:`_chunk_phase` instead.
+    ``report``: the ``phase_callback`` of :func:`solve`.
     """
     N = vb.shape[0]
     H = W.shape[1]
@@ -582,22 +587,27 @@ def _subsample_phase(W, vb, Y, opts, deadline, tail, columns):
     order = np.random.default_rng(int(opts["seed"])).permutation(N)
     count = chunk_count(N, H, columns, opts)
     if count:
-        return _chunk_phase(W, vb, Y, opts, deadline, tail, np.array_split(order, count))
+        return _chunk_phase(W, vb, Y, opts, deadline, tail, np.array_split(order, count),
+                            report)
     done, notes = 0, []
-    for n, budget in ((n_sub, int(opts["sub_iter"])), (mid_size(N, H, opts),
-                                                       int(opts["mid_iter"]))):
-        if not n:
-            continue
+    phases = [(n, budget) for n, budget in ((n_sub, int(opts["sub_iter"])),
+                                            (mid_size(N, H, opts), int(opts["mid_iter"])))
+              if n]
+    total = sum(budget for _, budget in phases)
+    for n, budget in phases:
         idx = np.sort(order[:n])
         sub = FlatData(vb[idx], Y[idx])
+        step = None if report is None else (
+            lambda k, pt, n=n, before=done: report(before + k, total, pt.energy * N / n,
+                                                   f"on {n} of {N} vertices"))
         pt, it, _ = _lbfgs_run(_Point(orthonormal_flat(W), sub, tail=tail * n / N), sub,
-                               budget, opts, deadline)
+                               budget, opts, deadline, step)
         W, done = pt.W, done + it
         notes.append(f"{it} L-BFGS iterations on {n} of {N} vertices")
     return W, done, ", " + ", then ".join(notes)
 
 
-def _chunk_phase(W, vb, Y, opts, deadline, tail, chunks):
+def _chunk_phase(W, vb, Y, opts, deadline, tail, chunks, report=None):
     """L-BFGS on the ``chunks`` of the vertices (index arrays that cover them once) in
     turn, ``chunk_every`` iterations on each, up to ``chunk_iter`` in all: the flat
     (12P, H), the iterations done and a note for the message.
@@ -611,7 +621,8 @@ def _chunk_phase(W, vb, Y, opts, deadline, tail, chunks):
     its products in that many parts, below the size from which the vertices
     of a flat problem are split otherwise: there they gained (TUNING.md). The
     phase ends early as the subsample's does: its optimality below ``tol``,
-    the time limit, or a line search that fails.
+    the time limit, or a line search that fails. ``report``: the
+    ``phase_callback`` of :func:`solve`.
     """
     N = vb.shape[0]
     every, budget = int(opts["chunk_every"]), int(opts["chunk_iter"])
@@ -619,27 +630,32 @@ def _chunk_phase(W, vb, Y, opts, deadline, tail, chunks):
     it = turn = 0
     stop = False
     visited = set()
+    sizes = sorted({c.size for c in chunks})
+    size = str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}-{sizes[-1]}"
+    where = f"on chunks of {size} of {N} vertices in turn"
     while it < budget and not stop:
         idx = np.sort(chunks[turn % len(chunks)])
         parts = PARTS if idx.size >= PARTS * MIN_PART_VERTICES else None
         sub = FlatData(vb[idx], Y[idx], parts=parts)
+        step = None if report is None else (
+            lambda k, pt, before=it, n=idx.size: report(before + k, budget,
+                                                        pt.energy * N / n, where))
         pt, done, stop = _lbfgs_run(_Point(W, sub, tail=tail * idx.size / N), sub,
-                                    min(every, budget - it), opts, deadline)
+                                    min(every, budget - it), opts, deadline, step)
         it += done
         if done:
             visited.add(turn % len(chunks))
         turn += 1
         W = pt.W
-    sizes = sorted({c.size for c in chunks})
-    size = str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}-{sizes[-1]}"
     return W, it, (f", {it} L-BFGS iterations on {len(visited)} of {len(chunks)} chunks of "
                    f"{size} of {N} vertices in turn (at most {every} on each)")
 
 
-def _lbfgs_run(pt, data, budget, opts, deadline):
+def _lbfgs_run(pt, data, budget, opts, deadline, step=None):
     """Up to ``budget`` L-BFGS iterations from ``pt`` on ``data`` (FlatData), the memory
     starting empty: the last point, the iterations done and whether the run ended early
-    (its optimality below ``tol``, the time limit, or a line search that failed)."""
+    (its optimality below ``tol``, the time limit, or a line search that failed);
+    ``step(done, point)`` after each iteration."""
     memory, done = [], 0
     for _ in range(budget):
         if pt.optimality < float(opts["tol"]) or time.perf_counter() > deadline:
@@ -649,6 +665,8 @@ def _lbfgs_run(pt, data, budget, opts, deadline):
         except _Stop:
             return pt, done, True
         done += 1
+        if step is not None:
+            step(done, pt)
     return pt, done, False
 
 
