@@ -334,8 +334,12 @@ def test_varpro_refuses_other_stages_and_bad_options():
     flat = synthetic("closest_flat")
     with pytest.raises(SolverError, match="unknown option 'max_itr'; did you mean 'max_iter'"):
         solve(flat, "varpro", {"max_itr": 3})
-    with pytest.raises(SolverError, match="max_iter must be an integer >= 0, got 'abc'"):
+    with pytest.raises(SolverError, match="option max_iter must be an integer, got 'abc'"):
         solve(flat, "varpro", {"max_iter": "abc"})
+    with pytest.raises(SolverError, match="option max_iter must be an integer, got 2.5"):
+        solve(flat, "varpro", {"max_iter": 2.5})
+    with pytest.raises(SolverError, match="max_iter must be an integer >= 0, got -1"):
+        solve(flat, "varpro", {"max_iter": -1})
     with pytest.raises(SolverError, match="tol must be a finite number >= 0, got nan"):
         solve(flat, "varpro", {"tol": float("nan")})
     with pytest.raises(SolverError, match="method must be one of lbfgs, gauss-newton"):
@@ -343,6 +347,10 @@ def test_varpro_refuses_other_stages_and_bad_options():
     # values from the command line arrive as text
     r = solve(flat, "varpro", {"tol": "1e-7", "max_iter": "2", "method": "gauss-newton"})
     assert r.options["tol"] == 1e-7 and r.options["max_iter"] == 2 and r.iterations <= 2
+    # an integral float is an integer (as the other back-ends take it): 1.3e6, "2e0"
+    r = solve(flat, "varpro", {"chunk_values": 1.3e6, "max_iter": "2e0", "max_time": 30})
+    assert r.options["chunk_values"] == 1_300_000 and type(r.options["chunk_values"]) is int
+    assert r.options["max_iter"] == 2 and r.options["max_time"] == 30.0
 
 
 @pytest.mark.parametrize("method", ["lbfgs", "gauss-newton"])

@@ -63,7 +63,6 @@ almost none of the energy (``principal_rtol``,
 judged, and if need be finished, on all the data.
 """
 
-import difflib
 import time
 
 import numpy as np
@@ -74,6 +73,7 @@ from ..flat_data import MIN_PART_VERTICES, PARTS, FlatData, total_energy
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
+from .options import check_options as _check_options
 
 DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
             "memory": 1, "als_warmup_iter": 50, "als_warmup_fraction": 0.25,
@@ -105,27 +105,20 @@ def accepts(problem, algorithm=None):
 
 
 def check_options(options, algorithm=None):
-    """The options merged over :data:`DEFAULTS`, each checked; SolverError names a bad one."""
-    from . import coerce_option
+    """The options merged over :data:`DEFAULTS`, each checked; SolverError names a bad one.
 
-    opts = dict(DEFAULTS)
-    for k, v in (options or {}).items():
-        v = coerce_option(v)  # "100" -> 100, "1e-7" -> 1e-07 (command-line values)
-        if k not in DEFAULTS:
-            close = difflib.get_close_matches(k, DEFAULTS, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise SolverError(f"varpro: unknown option {k!r}{hint} (options: "
-                              f"{', '.join(sorted(DEFAULTS))})")
-        opts[k] = v
+    Names and types by the back-ends' common rule
+    (:func:`~hsis_nlp.backends.options.check_options`: command-line text
+    converted, an integral float such as ``1.3e6`` taken as an integer),
+    then the ranges.
+    """
+    opts = _check_options("varpro", options, DEFAULTS)
     for k in _INT:
-        v = opts[k]
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
-            raise SolverError(f"varpro: {k} must be an integer >= 0, got {v!r}")
+        if opts[k] < 0:
+            raise SolverError(f"varpro: {k} must be an integer >= 0, got {opts[k]!r}")
     for k in _FLOAT:
-        v = opts[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
-                or not np.isfinite(v) or v < 0:
-            raise SolverError(f"varpro: {k} must be a finite number >= 0, got {v!r}")
+        if not np.isfinite(opts[k]) or opts[k] < 0:
+            raise SolverError(f"varpro: {k} must be a finite number >= 0, got {opts[k]!r}")
     if opts["method"] not in METHODS:
         raise SolverError(f"varpro: method must be one of {', '.join(METHODS)}, "
                           f"got {opts['method']!r}")
