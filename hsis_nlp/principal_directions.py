@@ -32,6 +32,7 @@ import scipy.linalg
 import scipy.sparse.linalg
 from scipy.linalg.blas import dsymv, dsyrk
 
+from .bilinear import vertex_blocks
 from .errors import HsisError
 from .threads import _blas_controllers, blas_threads
 
@@ -54,8 +55,8 @@ THREADS, THREADED_MIN_WORK = 2, 1e10
 
 
 def _blocks(n, per_item_bytes, block_bytes):
-    step = max(1, int((block_bytes or BLOCK_BYTES) // max(int(per_item_bytes), 1)))
-    return [slice(a, min(a + step, n)) for a in range(0, n, step)]
+    """Slices of ``range(n)`` (rows or columns) within ``block_bytes`` (default :data:`BLOCK_BYTES`)."""
+    return vertex_blocks(n, per_item_bytes, block_bytes or BLOCK_BYTES)
 
 
 def _fixed_signs(V):
