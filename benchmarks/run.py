@@ -745,6 +745,18 @@ def main(argv=None):
     refs = references()
     info = machine_info()
     planned = plan(cases, methods, threads, args.repeat)
+    old = None
+    if args.resume and (out_dir / f"{name}.json").exists():
+        old = json.loads((out_dir / f"{name}.json").read_text())
+        wanted = {run_key(p) for p in planned}
+        dropped = [r for r in old["runs"] if run_key(r) not in wanted]
+        if dropped:  # rewriting the file would lose them: refuse before any run
+            r = dropped[0]
+            ap.error(f"--resume: {out_dir / name}.json holds {len(dropped)} runs that this "
+                     f"command does not plan (e.g. {r['dataset']} H={r['handles']} "
+                     f"{r['method']}, run {r.get('repeat', 1)}); resuming would drop them. "
+                     f"Give the --cases, --methods, --threads and --repeat of that run "
+                     f"({' '.join(old.get('argv', []))}), or another --name or --out")
     if any(_is_hsis(m) for m in methods):
         # built once per install: not a cost of the runs timed below
         from hsis_nlp.stages import kernels
@@ -755,10 +767,8 @@ def main(argv=None):
     done = []
     first_time = {}
 
-    if args.resume and (out_dir / f"{name}.json").exists():
-        old = json.loads((out_dir / f"{name}.json").read_text())
-        wanted = {run_key(p) for p in planned}
-        done = [r for r in old["runs"] if run_key(r) in wanted]
+    if old is not None:
+        done = list(old["runs"])  # every one planned (checked above)
         now = info["date"]
         info = dict(old["machine"])
         if len({run_key(r) for r in done}) < len(planned):

@@ -76,3 +76,23 @@ def test_a_setting_whose_runs_were_stopped_is_not_kept_for_the_one_that_finished
     row = bench.summarise(runs, {})[0]
     assert "OMP 1 thr, median of 3 (10.0-10.0 s)" in row["settings"]
     assert "(2 thr stopped at 16 s, median of 3 (9.0-9.0 s), 2 not finished)" in row["settings"]
+
+
+def test_resume_refuses_a_plan_that_would_drop_earlier_runs(bench, shared_data, tmp_path,
+                                                            capsys):
+    import json
+
+    runs = [_run("dembones-4", 3.0, repeat, threads=1) for repeat in (1, 2)]
+    path = tmp_path / "b.json"
+    path.write_text(json.dumps({"runs": runs, "machine": {"date": "x"},
+                                "argv": ["--repeat", "2"]}))
+    before = path.read_bytes()
+    args = ["--cases", "cat-poses:10", "--methods", "dembones-4", "--threads", "1",
+            "--resume", "--out", str(tmp_path), "--name", "b"]
+    with pytest.raises(SystemExit) as stop:
+        bench.main(args + ["--repeat", "1"])  # would keep run 1 and lose run 2
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "holds 1 runs that this command does not plan" in err
+    assert "cat-poses H=10 dembones-4, run 2" in err and "--repeat 2" in err
+    assert path.read_bytes() == before and not (tmp_path / "b.md").exists()
