@@ -752,11 +752,13 @@ def main(argv=None):
         dropped = [r for r in old["runs"] if run_key(r) not in wanted]
         if dropped:  # rewriting the file would lose them: refuse before any run
             r = dropped[0]
+            omp = f" OMP {r['omp_threads']}" if r.get("omp_threads") is not None else ""
+            then = f" ({' '.join(old['argv'])})" if old.get("argv") else ""
             ap.error(f"--resume: {out_dir / name}.json holds {len(dropped)} runs that this "
                      f"command does not plan (e.g. {r['dataset']} H={r['handles']} "
-                     f"{r['method']}, run {r.get('repeat', 1)}); resuming would drop them. "
-                     f"Give the --cases, --methods, --threads and --repeat of that run "
-                     f"({' '.join(old.get('argv', []))}), or another --name or --out")
+                     f"{r['method']}{omp}, run {r.get('repeat', 1)}); resuming would drop "
+                     f"them. Give at least the --cases, --methods, --threads and --repeat "
+                     f"of the command that wrote it{then}, or another --name or --out")
     if any(_is_hsis(m) for m in methods):
         # built once per install: not a cost of the runs timed below
         from hsis_nlp.stages import kernels
@@ -774,7 +776,8 @@ def main(argv=None):
         if len({run_key(r) for r in done}) < len(planned):
             info["resumed"] = (info.get("resumed", "") + f"; resumed {now}").lstrip("; ")
             info.pop("loadavg_end", None)
-        raw_argv = old.get("argv", raw_argv)
+        # the file's runs are all in this plan: this command (without --resume) is its own
+        raw_argv = [a for a in raw_argv if a != "--resume"]
         for r in done:
             if not _is_hsis(r["method"]) and r.get("ok"):
                 first_time.setdefault((r["dataset"], r["handles"], r["method"], r.get("repeat", 1)),

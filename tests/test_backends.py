@@ -740,6 +740,11 @@ def test_a_time_limit_reaches_each_backend_through_its_declared_option():
                                           r"got 'abc'"),
     ("alternating", {"max_iter": 2.5}, "option max_iter must be an integer"),
     ("alternating", {"extrapolate": "maybe"}, "option extrapolate must be true or false"),
+    # a fractional value of any float type, and numpy's bools, are no integers
+    ("alternating", {"max_iter": np.float32(5.5)}, "option max_iter must be an integer"),
+    ("alternating", {"max_iter": np.True_}, "option max_iter must be an integer"),
+    ("varpro", {"chunk_iter": np.array(5.7)}, "option chunk_iter must be an integer"),
+    ("varpro", {"tol": True}, "option tol must be a number"),
     ("barrier", {"mu_int": 1e-3}, r"barrier: unknown option 'mu_int'; did you mean 'mu_init'\?"),
     ("barrier", {"max_iter": "many"}, "barrier: option max_iter must be an integer"),
     ("nlopt:LD_SLSQP", {"max_eval": 3}, r"unknown option 'max_eval'; did you mean 'maxeval'\?"),
@@ -756,7 +761,7 @@ def test_every_backend_refuses_unknown_options_and_wrong_types(solver, options, 
     with pytest.raises(SolverError, match=pattern):
         check_options(solver, options)
     # and solve() refuses them before solving, with the same words
-    problem = {"alternating": synthetic("closest_flat"),
+    problem = {"alternating": synthetic("closest_flat"), "varpro": synthetic("closest_flat"),
                "barrier": synthetic("mves")}.get(solver, HAND_MADE["rosenbrock"]())
     with pytest.raises(SolverError, match=pattern):
         solve(problem, solver, options)

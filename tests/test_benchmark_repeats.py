@@ -84,7 +84,7 @@ def test_resume_refuses_a_plan_that_would_drop_earlier_runs(bench, shared_data, 
 
     runs = [_run("dembones-4", 3.0, repeat, threads=1) for repeat in (1, 2)]
     path = tmp_path / "b.json"
-    path.write_text(json.dumps({"runs": runs, "machine": {"date": "x"},
+    path.write_text(json.dumps({"runs": runs, "machine": bench.machine_info(),
                                 "argv": ["--repeat", "2"]}))
     before = path.read_bytes()
     args = ["--cases", "cat-poses:10", "--methods", "dembones-4", "--threads", "1",
@@ -94,5 +94,12 @@ def test_resume_refuses_a_plan_that_would_drop_earlier_runs(bench, shared_data, 
     assert stop.value.code == 2
     err = capsys.readouterr().err
     assert "holds 1 runs that this command does not plan" in err
-    assert "cat-poses H=10 dembones-4, run 2" in err and "--repeat 2" in err
+    assert "cat-poses H=10 dembones-4 OMP 1, run 2" in err and "wrote it (--repeat 2)" in err
     assert path.read_bytes() == before and not (tmp_path / "b.md").exists()
+    # the plan that holds every run: nothing to run, the file re-rendered, the command
+    # recorded being this one (without --resume), which the file's runs now all fit
+    assert bench.main(args + ["--repeat", "2"]) == 0
+    out = json.loads(path.read_text())
+    assert len(out["runs"]) == 2
+    assert out["argv"] == [a for a in args if a != "--resume"] + ["--repeat", "2"]
+    assert (tmp_path / "b.md").exists()

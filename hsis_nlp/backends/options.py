@@ -10,6 +10,8 @@ before any solve.
 
 import difflib
 
+import numpy as np
+
 from ..errors import SolverError
 
 _TRUE = ("1", "true", "yes", "on")
@@ -32,12 +34,13 @@ def unknown_option(solver, name, names):
 def convert(value, kind):
     """``value`` as ``kind`` (bool, int, float or str), or raise ValueError.
 
-    Strings (from the command line) are parsed; an integral float is an int;
-    a bool is never a number.
+    Strings (from the command line) are parsed; an integral float (of any
+    float type) is an int, any other a refusal; a bool (also numpy's) is
+    never a number.
     """
     if kind is bool:
-        if isinstance(value, bool):
-            return value
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
         if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
             return value.strip().lower() in _TRUE
         raise ValueError
@@ -45,7 +48,7 @@ def convert(value, kind):
         if isinstance(value, str):
             return value
         raise ValueError
-    if isinstance(value, bool):
+    if isinstance(value, (bool, np.bool_)):
         raise ValueError
     if kind is int:
         if isinstance(value, str):
@@ -54,9 +57,11 @@ def convert(value, kind):
                 return int(value)
             except ValueError:
                 value = float(value)
-        if isinstance(value, float) and not value.is_integer():
+        if isinstance(value, (int, np.integer)):
+            return int(value)
+        if not float(value).is_integer():  # 2.5, np.float32(5.5), Fraction(5, 2): refused
             raise ValueError
-        return int(value)
+        return int(float(value))
     if kind is float:
         return float(value)
     return value  # pragma: no cover - a type the back-end checks itself

@@ -85,10 +85,9 @@ DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
 METHODS = ("lbfgs", "gauss-newton")
-_INT = ("max_iter", "memory", "als_warmup_iter", "warmup_min_vertices", "seed", "sub_iter",
-        "mid_iter", "chunk_values", "chunk_every", "chunk_iter", "cg_max_iter")
-_FLOAT = ("tol", "max_time", "als_warmup_fraction", "chunk_fraction", "cg_tol", "lambda_init",
-          "principal_rtol")
+#: the integer and the real-valued options (by their defaults' types), range-checked
+_INT = tuple(k for k, v in DEFAULTS.items() if type(v) is int)
+_FLOAT = tuple(k for k, v in DEFAULTS.items() if type(v) is float)
 #: relative ridge on each M_i^T M_i (as the closest-flat problem's)
 RIDGE = 1e-12
 #: a failed line search where one more ALS half-step would lower E by at most
