@@ -38,6 +38,7 @@ import numpy as np
 from .errors import HsisError, RigError
 from .metrics import evaluate, vertex_distances
 from .output import atomic_open
+from .stages.per_vertex import vertex_normals
 
 #: units of E_RMS and of every distance shown
 UNIT = "thousandths of half the rest bounding-box diagonal"
@@ -257,17 +258,6 @@ def _raster(scr, depth, faces, shape):
     return tri_id.reshape(rows, cols), bary.reshape(rows, cols, 3)
 
 
-def _vertex_normals(rest, faces):
-    """(N, 3) unit area-weighted vertex normals."""
-    tri = rest[faces]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(rest)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], n)
-    ln = np.linalg.norm(vn, axis=1, keepdims=True)
-    return vn / np.where(ln > 0, ln, 1.0)
-
-
 class _View:
     """One rendered view: which triangle and where in it, per pixel.
 
@@ -354,7 +344,7 @@ def _render(rest, faces, height=520, width=1400):
     most ``height`` pixels high and all of them side by side at most
     ``width`` pixels wide.
     """
-    normals = _vertex_normals(rest, faces)
+    normals = vertex_normals(rest, faces)
     vs = views(rest)
     ext = []
     for _, rot in vs:

@@ -9,8 +9,8 @@ from hsis_nlp.errors import ProblemError
 from hsis_nlp.mesh import one_ring
 from hsis_nlp.stages.closest_flat import FlatChart, closest_flat_problem, pca_flat
 from hsis_nlp.stages.mves import barycentric, enclosing_simplex, mves_problem, simplex_vertices
-from hsis_nlp.stages.per_vertex import (homogeneous, per_vertex_transforms, stacked_positions,
-                                        vertex_normals)
+from hsis_nlp.stages.per_vertex import (face_incidence, homogeneous, per_vertex_transforms,
+                                        stacked_positions, vertex_normals)
 from hsis_nlp.stages.weights import project_to_simplex, solve_weights, weights_problem
 from hsis_nlp.synthetic import make_animation
 
@@ -44,6 +44,25 @@ def test_vertex_normals_point_outwards_on_a_closed_tube(anim):
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
     c = anim.rest.mean(axis=0)
     assert np.mean(np.einsum("ni,ni->n", n, anim.rest - c) > 0) > 0.5
+
+
+def test_vertex_normals_of_some_vertices_and_several_poses_are_those_of_all(anim):
+    faces, poses = anim.faces, anim.poses
+    N = anim.rest.shape[0]
+    # the area-weighted sum of the faces' cross products, face by face
+    tri = poses[:, faces]  # (P, F, 3, 3)
+    fn = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
+    ref = np.zeros_like(poses)
+    for k in range(3):
+        np.add.at(ref, (slice(None), faces[:, k]), fn)
+    ref /= np.linalg.norm(ref, axis=-1, keepdims=True)
+    every = vertex_normals(poses, faces)
+    np.testing.assert_allclose(every, ref, atol=1e-12)
+    some = np.array([0, 3, N // 2, N - 1])
+    part = vertex_normals(poses, faces, face_incidence(faces, N)[some])
+    assert part.shape == (poses.shape[0], some.size, 3)
+    np.testing.assert_array_equal(part, every[:, some])  # the same sums, bit for bit
+    np.testing.assert_array_equal(vertex_normals(poses[1], faces), every[1])
 
 
 def test_flat_chart_round_trip_and_gauge(anim):

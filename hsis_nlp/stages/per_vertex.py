@@ -77,29 +77,48 @@ def _ring_sigma(A, vb):
     return G, np.sqrt(ev[:, 0] / np.maximum(ev[:, 2], 1e-300))
 
 
-def vertex_normals(positions, faces):
+def face_incidence(faces, n_vertices):
+    """The vertex-face incidence matrix: ``(n_vertices, F)`` CSR, 1 where a vertex is a
+    corner of a face, of the triangles ``faces`` (F, 3) int array."""
+    F = faces.shape[0]
+    return sp.csr_matrix((np.ones(3 * F), (faces.T.ravel(), np.tile(np.arange(F), 3))),
+                         shape=(int(n_vertices), F))
+
+
+def vertex_normals(positions, faces, incidence=None):
     """Area-weighted unit vertex normals.
+
+    .. math:: n_i = \frac{\sum_{f \ni i} (b_f - a_f) \times (c_f - a_f)}
+                         {\| \sum_{f \ni i} (b_f - a_f) \times (c_f - a_f) \|}
 
     Parameters
     ----------
     positions : (..., N, 3) float array
         One or several meshes with the same triangles.
     faces : (F, 3) int array
+    incidence : (M, F) sparse matrix, optional
+        Rows of :func:`face_incidence` (default: all N): the vertices whose
+        normals are wanted. Built once, it serves every pose.
 
     Returns
     -------
-    (..., N, 3) float array
+    (..., M, 3) float array
         Zero for vertices in no triangle.
     """
     pos = np.asarray(positions, dtype=float)
-    a, b, c = (pos[..., faces[:, k], :] for k in range(3))
-    fn = np.cross(b - a, c - a)  # twice the area times the unit normal
-    N = pos.shape[-2]
+    if incidence is None:
+        incidence = face_incidence(faces, pos.shape[-2])
+    a = pos[..., faces[:, 0], :]
+    e1 = pos[..., faces[:, 1], :] - a
+    e2 = pos[..., faces[:, 2], :] - a
+    # the cross product e1 x e2 (twice the area times the unit normal), component-wise
+    fn = np.empty_like(e1)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        fn[..., i] = e1[..., j] * e2[..., k] - e1[..., k] * e2[..., j]
     F = faces.shape[0]
-    S = sp.csr_matrix((np.ones(3 * F), (faces.T.ravel(), np.tile(np.arange(F), 3))),
-                      shape=(N, F))
     flat = np.moveaxis(fn, -2, 0).reshape(F, -1)
-    vn = np.moveaxis((S @ flat).reshape((N,) + fn.shape[:-2] + (3,)), 0, -2)
+    M = incidence.shape[0]
+    vn = np.moveaxis((incidence @ flat).reshape((M,) + fn.shape[:-2] + (3,)), 0, -2)
     norm = np.linalg.norm(vn, axis=-1, keepdims=True)
     return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
 
@@ -182,16 +201,18 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
             mean = G[planar, :3, 3] / cnt[:, None]
             rad = np.sqrt(np.maximum(np.trace(G[planar, :3, :3], axis1=1, axis2=2) / cnt
                                      - (mean ** 2).sum(axis=1), 1e-300))
-            n0 = vertex_normals(rest, faces)[planar]
+            incidence = face_incidence(faces, N)[planar]  # once for every pose
+            n0 = vertex_normals(rest, faces, incidence)
             # (P, k, 3), a few poses at a time: the face arrays of all poses at once
             # were the peak of the stage (several (P, F, 3) arrays)
             n1 = np.empty((P, planar.size, 3))
 
             def normals_block(b):
-                n1[b] = vertex_normals(poses[b], faces)[:, planar]
+                n1[b] = vertex_normals(poses[b], faces, incidence)
 
-            # side by side, smaller blocks: as the solves below
-            blocks, n_threads = _blocks_side_by_side(P, 8 * 3 * 12 * faces.shape[0])
+            # side by side, smaller blocks: as the solves below (four (F, 3) arrays a
+            # pose in vertex_normals, and the gathers)
+            blocks, n_threads = _blocks_side_by_side(P, 8 * 3 * 6 * faces.shape[0])
             threads.side_by_side(normals_block, [(b,) for b in blocks], n_threads)
             vq = homogeneous(rest[planar] + rad[:, None] * n0)
             yq = stacked_positions(poses[:, planar] + rad[None, :, None] * n1)
