@@ -192,7 +192,7 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
     # no second (N, 4, 3P) array for the products
     R = np.empty((N, 4, 3 * P))
     for c in range(4):
-        R[:, c, :] = A @ (vb[:, c:c + 1] * Y)
+        R[:, c, :] = A @ (vb[:, c:c + 1] * Y if c < 3 else Y)  # vbar_i3 = 1
     augmented = np.zeros(N, bool)
     if faces is not None:
         planar = np.where(sigma < planar_tol)[0]
@@ -203,22 +203,27 @@ def per_vertex_transforms(rest, poses, adjacency, faces=None, degenerate_tol=1e-
                                      - (mean ** 2).sum(axis=1), 1e-300))
             incidence = face_incidence(faces, N)[planar]  # once for every pose
             n0 = vertex_normals(rest, faces, incidence)
-            # (P, k, 3), a few poses at a time: the face arrays of all poses at once
-            # were the peak of the stage (several (P, F, 3) arrays)
-            n1 = np.empty((P, planar.size, 3))
+            # (k, P, 3), as the stacked positions, a few poses at a time: the face arrays
+            # of all poses at once were the peak of the stage (several (P, F, 3) arrays)
+            n1 = np.empty((planar.size, P, 3))
 
             def normals_block(b):
-                n1[b] = vertex_normals(poses[b], faces, incidence)
+                n1[:, b] = vertex_normals(poses[b], faces, incidence).transpose(1, 0, 2)
 
             # side by side, smaller blocks: as the solves below (four (F, 3) arrays a
             # pose in vertex_normals, and the gathers)
             blocks, n_threads = _blocks_side_by_side(P, 8 * 3 * 6 * faces.shape[0])
             threads.side_by_side(normals_block, [(b,) for b in blocks], n_threads)
             vq = homogeneous(rest[planar] + rad[:, None] * n0)
-            yq = stacked_positions(poses[:, planar] + rad[None, :, None] * n1)
+            yq = Y[planar]  # (k, 3P): the planar vertices' y_i, plus l n'_i
+            yq += rad[:, None] * n1.reshape(planar.size, 3 * P)
+            del n1
             G[planar] += vq[:, :, None] * vq[:, None, :]
+            Rq = R[planar]  # gathered and scattered once
             for c in range(4):  # one (k, 3P) product at a time, not (k, 4, 3P) twice
-                R[planar, c, :] += vq[:, c:c + 1] * yq
+                Rq[:, c, :] += vq[:, c:c + 1] * yq
+            R[planar] = Rq
+            del Rq
             augmented[planar] = np.linalg.norm(n0, axis=1) > 0
     # solve in ring-centred coordinates u = S vbar, S = [[I, -m], [0, 1]] (m the
     # ring mean): G_c = S G S^T is well conditioned, and T^T = S^T T_c^T
