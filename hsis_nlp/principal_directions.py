@@ -20,6 +20,15 @@ small matrix). No centred copy
 of ``X`` is formed: each block is centred and weighted when it is used.
 ``svd`` is the reference (the full thin SVD of the centred copy).
 
+Where that Gram matrix would cost much (:data:`SUBSPACE_MIN_WORK`), ``auto``
+finds the same directions without it, by block subspace iteration with a
+Rayleigh-Ritz step on ``b = k + p`` vectors: ``Q <- orth(X_c^T X_c Q)``,
+each step two products of ``X_c`` with ``b`` columns (``X_c Q =
+sqrt(omega) (X Q - 1 p^T Q)``, ``X_c^T Z = X^T sqrt(omega) Z - p 1^T
+sqrt(omega) Z``), until every wanted Ritz pair's residual
+``||C v - lambda v||`` is at most ``SUBSPACE_TOL lambda_1``; the
+covariance route when it does not get there in ``SUBSPACE_MAX_ITER`` steps.
+
 Each direction's sign is fixed (its entry of largest magnitude positive), so
 that every method returns the same basis when the leading singular values are
 distinct.
@@ -37,7 +46,15 @@ from .errors import HsisError
 from .threads import _blas_controllers, blas_threads
 
 #: methods of :func:`principal_directions`
-METHODS = ("auto", "covariance", "gram", "svd")
+METHODS = ("auto", "covariance", "gram", "subspace", "svd")
+
+#: ``auto`` takes the subspace iteration from this many multiply-adds of the Gram matrix
+#: (N D min(N, D)) on, when min(N, D) is at least SUBSPACE_MIN_RATIO blocks (a Gram
+#: matrix's cost grows with min(N, D), the iteration's with its block); the block has
+#: k + max(SUBSPACE_MIN_EXTRA, k) vectors, its steps stop at a relative residual of
+#: SUBSPACE_TOL or after SUBSPACE_MAX_ITER (see TUNING.md)
+SUBSPACE_MIN_WORK, SUBSPACE_MIN_RATIO = 1e11, 100
+SUBSPACE_MIN_EXTRA, SUBSPACE_TOL, SUBSPACE_MAX_ITER = 20, 1e-12, 60
 
 #: Lanczos instead of a dense eigensolver for a Gram matrix of at least this size
 #: and at most 1/LANCZOS_MIN_RATIO of its eigenpairs wanted (see TUNING.md)
@@ -94,9 +111,21 @@ def _top_eigenvectors(S, k):
     return lam[::-1], U[:, ::-1]
 
 
-def choose_method(n_rows, n_cols):
-    """``"covariance"`` when ``n_rows >= n_cols``, else ``"gram"`` (the smaller eigenproblem)."""
-    return "covariance" if int(n_rows) >= int(n_cols) else "gram"
+def choose_method(n_rows, n_cols, k=1):
+    """``"covariance"`` when ``n_rows >= n_cols``, else ``"gram"`` (the smaller eigenproblem);
+    ``"subspace"`` instead where that Gram matrix costs at least :data:`SUBSPACE_MIN_WORK`
+    multiply-adds and ``min(n_rows, n_cols)`` is at least :data:`SUBSPACE_MIN_RATIO` times
+    the iteration's block of ``k`` wanted and extra vectors."""
+    n_rows, n_cols, k = int(n_rows), int(n_cols), int(k)
+    small = min(n_rows, n_cols)
+    if (float(n_rows) * n_cols * small >= SUBSPACE_MIN_WORK
+            and small >= SUBSPACE_MIN_RATIO * _block_size(k)):
+        return "subspace"
+    return "covariance" if n_rows >= n_cols else "gram"
+
+
+def _block_size(k):
+    return k + max(SUBSPACE_MIN_EXTRA, k)
 
 
 def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
@@ -110,8 +139,9 @@ def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
         Number of directions, ``0 <= k <= min(N - 1, D)``.
     weights : (N,) float array, optional
         Non-negative row weights :math:`\\omega_i` (not all zero); default equal.
-    method : {"auto", "covariance", "gram", "svd"}
-        ``auto`` is :func:`choose_method`; ``svd`` holds the centred (N, D)
+    method : {"auto", "covariance", "gram", "subspace", "svd"}
+        ``auto`` is :func:`choose_method`; ``subspace`` the block subspace
+        iteration of the module docstring; ``svd`` holds the centred (N, D)
         copy and its SVD (the reference, for tests).
     block_bytes : int, optional
         Size of the centred block formed at a time (default :data:`BLOCK_BYTES`).
@@ -145,7 +175,7 @@ def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
     if k == 0:
         return mean, np.zeros((D, 0))
     if method == "auto":
-        method = choose_method(N, D)
+        method = choose_method(N, D, k)
     if method == "svd":
         _, _, vt = np.linalg.svd((x - mean) * sw[:, None], full_matrices=False)
         return mean, _fixed_signs(vt[:k].T)
@@ -157,8 +187,15 @@ def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
 
 
 def _directions(x, mean, sw, k, method, block_bytes):
-    """:func:`principal_directions`' directions by ``method`` ("covariance" or "gram")."""
+    """:func:`principal_directions`' directions by ``method`` ("covariance", "gram" or
+    "subspace")."""
     N, D = x.shape
+    if method == "subspace":
+        V = _subspace_directions(x, mean, sw, k)
+        if V is not None:
+            return _fixed_signs(V)
+        # not converged: the smaller Gram matrix after all
+        method = "covariance" if N >= D else "gram"
     if method == "gram":
         V = _gram_directions(x, mean, sw, k, block_bytes)
         if V is not None:
@@ -190,3 +227,44 @@ def _gram_directions(x, mean, sw, k, block_bytes):
         V[c] = Xc.T @ U
     V /= np.sqrt(lam)
     return V
+
+
+def _subspace_directions(x, mean, sw, k):
+    """The ``k`` leading directions by block subspace iteration (module docstring), or None
+    when they do not converge within :data:`SUBSPACE_MAX_ITER` steps.
+
+    Parameters
+    ----------
+    x : (N, D) float array
+    mean : (D,) float array
+    sw : (N,) float array
+        Square roots of the weights.
+    k : int
+
+    Returns
+    -------
+    (D, k) float array or None
+    """
+    N, D = x.shape
+    b = min(_block_size(k), D)
+
+    def centred(Q):  # X_c Q (N, b)
+        return sw[:, None] * (x @ Q - mean @ Q)
+
+    def centred_t(Z):  # X_c^T Z (D, b)
+        Zw = sw[:, None] * Z
+        return x.T @ Zw - np.outer(mean, Zw.sum(axis=0))
+
+    # a fixed start: the same directions on every run
+    Q, _ = np.linalg.qr(np.random.default_rng(0).standard_normal((D, b)))
+    for _ in range(SUBSPACE_MAX_ITER):
+        Z = centred(Q)
+        lam, U = np.linalg.eigh(Z.T @ Z)  # Rayleigh-Ritz on span(Q)
+        lam, U = lam[::-1], U[:, ::-1]
+        Q = Q @ U  # Ritz vectors, largest first
+        Y = centred_t(Z @ U)  # C Q
+        resid = np.linalg.norm(Y[:, :k] - Q[:, :k] * lam[:k], axis=0)
+        if lam[0] > 0 and resid.max() <= SUBSPACE_TOL * lam[0]:
+            return Q[:, :k]
+        Q, _ = np.linalg.qr(Y)
+    return None

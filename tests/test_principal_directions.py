@@ -92,6 +92,35 @@ def test_lanczos_and_the_dense_eigensolver_agree(monkeypatch, shape):
     assert np.abs(lanczos - ref).max() < 1e-8
 
 
+@pytest.mark.parametrize("shape", [(900, 120), (300, 700)])
+def test_the_subspace_iteration_gives_the_leading_directions(monkeypatch, shape):
+    rng = np.random.default_rng(4)
+    N, D = shape
+    # the same slowly decaying spectrum, a small gap after the 8th direction
+    s = np.concatenate([np.linspace(10, 5, 8), [4.95], np.geomspace(4, 1e-3, min(N, D) - 9)])
+    U = np.linalg.qr(rng.standard_normal((N, len(s))))[0]
+    V = np.linalg.qr(rng.standard_normal((D, len(s))))[0]
+    x = (U * s) @ V.T + 3.0
+    w = rng.uniform(0.5, 2.0, N)
+    m_ref, ref = pdir.principal_directions(x, 8, w, method="svd")
+    mean, sub = pdir.principal_directions(x, 8, w, method="subspace")
+    assert np.abs(sub - ref).max() < 1e-8 and np.abs(mean - m_ref).max() < 1e-12
+    assert np.abs(sub.T @ sub - np.eye(8)).max() < 1e-12
+    # "auto" takes it where the Gram matrix would cost at least SUBSPACE_MIN_WORK
+    assert pdir.choose_method(N, D, 8) == ("covariance" if N >= D else "gram")
+    monkeypatch.setattr(pdir, "SUBSPACE_MIN_WORK", 1.0)
+    assert pdir.choose_method(N, D, 8) != "subspace"  # min(N, D) < 100 blocks of 28
+    monkeypatch.setattr(pdir, "SUBSPACE_MIN_RATIO", 4)
+    assert pdir.choose_method(N, D, 8) == "subspace"
+    assert np.array_equal(pdir.principal_directions(x, 8, w)[1], sub)
+    assert pdir.choose_method(N, D, 40) != "subspace"  # 120 < 4 blocks of 80
+    # not converged within the steps allowed: the Gram matrix's directions, exactly
+    monkeypatch.setattr(pdir, "SUBSPACE_MAX_ITER", 1)
+    _, fallback = pdir.principal_directions(x, 8, w, method="subspace")
+    _, gram = pdir.principal_directions(x, 8, w, method="covariance" if N >= D else "gram")
+    assert np.array_equal(fallback, gram)
+
+
 def test_rank_deficient_rows_still_give_orthonormal_directions():
     rng = np.random.default_rng(2)
     x = rng.standard_normal((20, 2)) @ rng.standard_normal((2, 50)) + 1.0  # centred rank 2
@@ -112,7 +141,7 @@ def test_pca_flat_is_mean_and_directions(stage1):
     ({"k": 30}, "k must lie in [0, min(N-1, D)] = [0, 9], got 30"),
     ({"k": 2, "weights": -np.ones(10)}, "weights must be 10 finite non-negative"),
     ({"k": 2, "weights": np.ones(3)}, "weights must be 10"),
-    ({"k": 2, "method": "qr"}, "method must be one of auto, covariance, gram, svd, got 'qr'"),
+    ({"k": 2, "method": "qr"}, "method must be one of auto, covariance, gram, subspace, svd, got 'qr'"),
 ])
 def test_bad_arguments_are_refused_by_name(kwargs, words):
     with pytest.raises(HsisError) as e:
