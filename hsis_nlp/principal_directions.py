@@ -26,8 +26,12 @@ Rayleigh-Ritz step on ``b = k + p`` vectors: ``Q <- orth(X_c^T X_c Q)``,
 each step two products of ``X_c`` with ``b`` columns (``X_c Q =
 sqrt(omega) (X Q - 1 p^T Q)``, ``X_c^T Z = X^T sqrt(omega) Z - p 1^T
 sqrt(omega) Z``), until every wanted Ritz pair's residual
-``||C v - lambda v||`` is at most ``SUBSPACE_TOL lambda_1``; the
-covariance route when it does not get there in ``SUBSPACE_MAX_ITER`` steps.
+``||C v - lambda v||`` is at most ``SUBSPACE_TOL lambda_1``; the smaller
+Gram matrix (``covariance`` or ``gram``) when it does not get there in
+``SUBSPACE_MAX_ITER`` steps, or when the largest residual has not halved
+in ``SUBSPACE_STALL`` steps. Its directions agree with the Gram matrix's to
+about ``SUBSPACE_TOL`` over the relative gap after the k-th eigenvalue:
+more than rounding, and plenty for the flat's start.
 
 Each direction's sign is fixed (its entry of largest magnitude positive), so
 that every method returns the same basis when the leading singular values are
@@ -55,6 +59,9 @@ METHODS = ("auto", "covariance", "gram", "subspace", "svd")
 #: SUBSPACE_TOL or after SUBSPACE_MAX_ITER (see TUNING.md)
 SUBSPACE_MIN_WORK, SUBSPACE_MIN_RATIO = 1e11, 100
 SUBSPACE_MIN_EXTRA, SUBSPACE_TOL, SUBSPACE_MAX_ITER = 20, 1e-12, 60
+#: steps in which the largest residual must halve, else the Gram matrix (a residual stuck at
+#: its rounding floor, or a spectrum too flat to separate the k-th direction in time)
+SUBSPACE_STALL = 8
 
 #: Lanczos instead of a dense eigensolver for a Gram matrix of at least this size
 #: and at most 1/LANCZOS_MIN_RATIO of its eigenpairs wanted (see TUNING.md)
@@ -112,10 +119,24 @@ def _top_eigenvectors(S, k):
 
 
 def choose_method(n_rows, n_cols, k=1):
-    """``"covariance"`` when ``n_rows >= n_cols``, else ``"gram"`` (the smaller eigenproblem);
-    ``"subspace"`` instead where that Gram matrix costs at least :data:`SUBSPACE_MIN_WORK`
-    multiply-adds and ``min(n_rows, n_cols)`` is at least :data:`SUBSPACE_MIN_RATIO` times
-    the iteration's block of ``k`` wanted and extra vectors."""
+    """The method of ``principal_directions(method="auto")``.
+
+    Parameters
+    ----------
+    n_rows, n_cols : int
+        The shape (N, D) of the rows.
+    k : int
+        Directions wanted.
+
+    Returns
+    -------
+    str
+        ``"covariance"`` when ``n_rows >= n_cols``, else ``"gram"`` (the
+        smaller eigenproblem); ``"subspace"`` instead where that Gram matrix
+        costs at least :data:`SUBSPACE_MIN_WORK` multiply-adds and
+        ``min(n_rows, n_cols)`` is at least :data:`SUBSPACE_MIN_RATIO` times
+        the iteration's block of ``k`` wanted and extra vectors.
+    """
     n_rows, n_cols, k = int(n_rows), int(n_cols), int(k)
     small = min(n_rows, n_cols)
     if (float(n_rows) * n_cols * small >= SUBSPACE_MIN_WORK
@@ -125,6 +146,7 @@ def choose_method(n_rows, n_cols, k=1):
 
 
 def _block_size(k):
+    """Vectors of the subspace iteration's block for ``k`` wanted directions."""
     return k + max(SUBSPACE_MIN_EXTRA, k)
 
 
@@ -231,7 +253,8 @@ def _gram_directions(x, mean, sw, k, block_bytes):
 
 def _subspace_directions(x, mean, sw, k):
     """The ``k`` leading directions by block subspace iteration (module docstring), or None
-    when they do not converge within :data:`SUBSPACE_MAX_ITER` steps.
+    when they do not converge within :data:`SUBSPACE_MAX_ITER` steps, when the residual
+    stalls (:data:`SUBSPACE_STALL`) or when the rows do not vary.
 
     Parameters
     ----------
@@ -257,14 +280,20 @@ def _subspace_directions(x, mean, sw, k):
 
     # a fixed start: the same directions on every run
     Q, _ = np.linalg.qr(np.random.default_rng(0).standard_normal((D, b)))
+    history = []  # the largest relative residual of each step
     for _ in range(SUBSPACE_MAX_ITER):
         Z = centred(Q)
         lam, U = np.linalg.eigh(Z.T @ Z)  # Rayleigh-Ritz on span(Q)
         lam, U = lam[::-1], U[:, ::-1]
+        if not lam[0] > 0:  # no variance (or not finite): the Gram matrix's answer
+            return None
         Q = Q @ U  # Ritz vectors, largest first
         Y = centred_t(Z @ U)  # C Q
-        resid = np.linalg.norm(Y[:, :k] - Q[:, :k] * lam[:k], axis=0)
-        if lam[0] > 0 and resid.max() <= SUBSPACE_TOL * lam[0]:
+        resid = float(np.linalg.norm(Y[:, :k] - Q[:, :k] * lam[:k], axis=0).max()) / lam[0]
+        if resid <= SUBSPACE_TOL:
             return Q[:, :k]
+        history.append(resid)
+        if len(history) > SUBSPACE_STALL and resid > 0.5 * history[-1 - SUBSPACE_STALL]:
+            return None
         Q, _ = np.linalg.qr(Y)
     return None

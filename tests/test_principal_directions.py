@@ -121,13 +121,21 @@ def test_the_subspace_iteration_gives_the_leading_directions(monkeypatch, shape)
     assert np.array_equal(fallback, gram)
 
 
-def test_rank_deficient_rows_still_give_orthonormal_directions():
+@pytest.mark.parametrize("method", ["gram", "subspace"])
+def test_rank_deficient_rows_still_give_orthonormal_directions(method):
     rng = np.random.default_rng(2)
     x = rng.standard_normal((20, 2)) @ rng.standard_normal((2, 50)) + 1.0  # centred rank 2
-    mean, B = pdir.principal_directions(x, 4, method="gram")  # Gram falls back
+    mean, B = pdir.principal_directions(x, 4, method=method)  # Gram falls back
     assert np.abs(B.T @ B - np.eye(4)).max() < 1e-10
     _, ref = pdir.principal_directions(x, 2, method="svd")
     assert np.max(scipy.linalg.subspace_angles(B[:, :2], ref)) < 1e-8
+
+
+def test_rows_without_variance_fall_back_from_the_subspace_iteration():
+    x = np.tile(np.arange(30.0), (200, 1))  # every row the same
+    mean, B = pdir.principal_directions(x, 3, method="subspace")
+    _, gram = pdir.principal_directions(x, 3, method="covariance")
+    assert np.array_equal(B, gram) and np.array_equal(mean, np.arange(30.0))
 
 
 def test_pca_flat_is_mean_and_directions(stage1):

@@ -36,8 +36,9 @@ def pca_flat(x, n_handles, weights=None, method="auto", block_bytes=None):
               [\sqrt{\omega_i} (x_i - p)]_i
 
     computed by :func:`hsis_nlp.principal_directions.principal_directions`
-    from the (12P, 12P) or (N, N) Gram matrix accumulated a block at a time
-    (no centred copy of ``x``, no full SVD).
+    from the (12P, 12P) or (N, N) Gram matrix accumulated a block at a time,
+    or on large data by block subspace iteration (no centred copy of ``x``,
+    no full SVD).
 
     Parameters
     ----------
@@ -47,7 +48,7 @@ def pca_flat(x, n_handles, weights=None, method="auto", block_bytes=None):
         H; the flat has dimension H-1.
     weights : (N,) float array, optional
         Per-vertex confidence (e.g. the inverse ring residual); default equal.
-    method : {"auto", "covariance", "gram", "svd"}
+    method : {"auto", "covariance", "gram", "subspace", "svd"}
         See :func:`~hsis_nlp.principal_directions.principal_directions`.
     block_bytes : int, optional
         Bytes of the centred block formed at a time.

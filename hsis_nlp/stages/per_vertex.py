@@ -78,15 +78,25 @@ def _ring_sigma(A, vb):
 
 
 def face_incidence(faces, n_vertices):
-    """The vertex-face incidence matrix: ``(n_vertices, F)`` CSR, 1 where a vertex is a
-    corner of a face, of the triangles ``faces`` (F, 3) int array."""
+    """The vertex-face incidence matrix of a triangle mesh.
+
+    Parameters
+    ----------
+    faces : (F, 3) int array
+    n_vertices : int
+
+    Returns
+    -------
+    (n_vertices, F) scipy CSR matrix
+        1 where a vertex is a corner of a face.
+    """
     F = faces.shape[0]
     return sp.csr_matrix((np.ones(3 * F), (faces.T.ravel(), np.tile(np.arange(F), 3))),
                          shape=(int(n_vertices), F))
 
 
 def vertex_normals(positions, faces, incidence=None):
-    """Area-weighted unit vertex normals.
+    r"""Area-weighted unit vertex normals.
 
     .. math:: n_i = \frac{\sum_{f \ni i} (b_f - a_f) \times (c_f - a_f)}
                          {\| \sum_{f \ni i} (b_f - a_f) \times (c_f - a_f) \|}
