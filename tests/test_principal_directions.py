@@ -73,16 +73,19 @@ def test_the_block_size_does_not_change_the_result(stage1, method):
     assert np.abs(B7 - B).max() < 1e-10
 
 
-@pytest.mark.parametrize("shape", [(300, 60), (40, 300)])
-def test_lanczos_and_the_dense_eigensolver_agree(monkeypatch, shape):
-    rng = np.random.default_rng(1)
-    N, D = shape
-    # a slowly decaying spectrum with a small gap after the 8th direction
+def _slow_spectrum(seed, N, D):
+    """Rows (N, D) with a slowly decaying spectrum and a small gap after the 8th direction,
+    off the origin, and row weights (N,)."""
+    rng = np.random.default_rng(seed)
     s = np.concatenate([np.linspace(10, 5, 8), [4.95], np.geomspace(4, 1e-3, min(N, D) - 9)])
     U = np.linalg.qr(rng.standard_normal((N, len(s))))[0]
     V = np.linalg.qr(rng.standard_normal((D, len(s))))[0]
-    x = (U * s) @ V.T + 3.0
-    w = rng.uniform(0.5, 2.0, N)
+    return (U * s) @ V.T + 3.0, rng.uniform(0.5, 2.0, N)
+
+
+@pytest.mark.parametrize("shape", [(300, 60), (40, 300)])
+def test_lanczos_and_the_dense_eigensolver_agree(monkeypatch, shape):
+    x, w = _slow_spectrum(1, *shape)
     monkeypatch.setattr(pdir, "LANCZOS_MIN_SIZE", 10 ** 9)
     _, dense = pdir.principal_directions(x, 8, w)
     monkeypatch.setattr(pdir, "LANCZOS_MIN_SIZE", 10)
@@ -94,14 +97,8 @@ def test_lanczos_and_the_dense_eigensolver_agree(monkeypatch, shape):
 
 @pytest.mark.parametrize("shape", [(900, 120), (300, 700)])
 def test_the_subspace_iteration_gives_the_leading_directions(monkeypatch, shape):
-    rng = np.random.default_rng(4)
     N, D = shape
-    # the same slowly decaying spectrum, a small gap after the 8th direction
-    s = np.concatenate([np.linspace(10, 5, 8), [4.95], np.geomspace(4, 1e-3, min(N, D) - 9)])
-    U = np.linalg.qr(rng.standard_normal((N, len(s))))[0]
-    V = np.linalg.qr(rng.standard_normal((D, len(s))))[0]
-    x = (U * s) @ V.T + 3.0
-    w = rng.uniform(0.5, 2.0, N)
+    x, w = _slow_spectrum(4, N, D)
     m_ref, ref = pdir.principal_directions(x, 8, w, method="svd")
     mean, sub = pdir.principal_directions(x, 8, w, method="subspace")
     assert np.abs(sub - ref).max() < 1e-8 and np.abs(mean - m_ref).max() < 1e-12
