@@ -193,6 +193,9 @@ def principal_directions(x, k, weights=None, method="auto", block_bytes=None):
         raise HsisError(f"principal directions: weights must be {N} finite non-negative "
                         "values, not all zero")
     mean = (w @ x) / w.sum()
+    if not np.isfinite(mean).all():  # NaN or Inf in x (a NaN stays NaN at weight 0)
+        raise HsisError("principal directions: x holds NaN or Inf values (or values too "
+                        "large to sum); pass finite rows")
     sw = np.sqrt(w)
     if k == 0:
         return mean, np.zeros((D, 0))

@@ -154,6 +154,19 @@ def test_bad_arguments_are_refused_by_name(kwargs, words):
     assert words in str(e.value)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+@pytest.mark.parametrize("method", ["covariance", "gram", "subspace", "svd"])
+def test_rows_with_nan_or_inf_are_refused_by_every_method(method, bad):
+    x = np.random.default_rng(3).standard_normal((10, 12))
+    x[4, 7] = bad
+    with pytest.raises(HsisError) as e:
+        pdir.principal_directions(x, 3, method=method)
+    assert "x holds NaN or Inf values" in str(e.value)
+    x[4, 7] = 0.0
+    mean, V = pdir.principal_directions(x, 3, method=method)
+    assert np.isfinite(V).all() and np.allclose(V.T @ V, np.eye(3))
+
+
 @pytest.mark.parametrize("method", ["covariance", "gram"])
 def test_a_large_gram_matrix_on_two_blas_threads_gives_the_same_directions(stage1, method,
                                                                            monkeypatch):
