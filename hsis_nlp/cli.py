@@ -719,12 +719,13 @@ def _print_result(problem, result, ref, out):
 def _solve(args):
     from .backends import solve
     from .compare import parse_spec, solver_options
-    from .problem_file import check_reference, load_problem
+    from .problem_file import check_reference, input_files, load_problem
 
     if args.out:
         from .output import check_output_file
 
-        check_output_file(args.out, "--out", inputs=[args.file])
+        # never the manifest or the NPZ it names, even where hsis wrote them
+        check_output_file(args.out, "--out", inputs=input_files(args.file))
     # the solver and its options are checked before the problem is loaded
     opts = solver_options(args.solver, {args.solver: _key_values(args.option)}, args.time_limit)
     problem = load_problem(args.file)

@@ -300,6 +300,28 @@ def _dumps(obj):
                          text)
 
 
+def input_files(path):
+    """The files that loading the problem at ``path`` reads: the manifest and its NPZ.
+
+    For the output checks that run before the problem is loaded, so a manifest
+    that cannot be read yet only gives the paths its name implies (the NPZ
+    beside it); a readable one adds the NPZ it names.
+
+    Returns
+    -------
+    list of pathlib.Path
+    """
+    manifest_path, npz_path = _paths(path)
+    files = [manifest_path, npz_path]
+    try:
+        m = read_manifest(manifest_path)
+        if m.get("format") != RECIPE_FORMAT:
+            files.append(_npz_path(manifest_path, m["npz"]))
+    except ProblemError:
+        pass  # load_problem says what is wrong with it, after the checks
+    return files
+
+
 def read_manifest(path):
     """The manifest (or recipe) dict of ``path``, checked for format and version.
 

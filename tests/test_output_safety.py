@@ -120,6 +120,25 @@ def test_solve_out_keeps_a_users_file(tmp_path, capsys, no_work):
     assert target.read_text() == "{}\n"
 
 
+def test_solve_out_never_replaces_the_problem_it_reads(anim_files, tmp_path, capsys,
+                                                      monkeypatch):
+    # --save-problems wrote the manifest and its NPZ, so the folder's record lists them:
+    # still inputs of this solve, never its output
+    probs = tmp_path / "probs"
+    assert _skin(anim_files, tmp_path / "out", "--save-problems", str(probs)) == 0
+    manifest = sorted(probs.glob("mves*.json"))[0]
+    npz = manifest.with_suffix(".npz")
+    before = {f: f.read_bytes() for f in (manifest, npz)}
+    import hsis_nlp.backends as backends
+
+    monkeypatch.setattr(backends, "solve", lambda *a, **k: pytest.fail("solve started"))
+    capsys.readouterr()
+    for target in (npz, manifest):
+        assert main(["solve", str(manifest), "--out", str(target)]) == 2
+        assert f"--out {target}: is an input" in capsys.readouterr().err
+    assert {f: f.read_bytes() for f in (manifest, npz)} == before
+
+
 def test_save_problems_keeps_a_users_file(anim_files, tmp_path, capsys, no_work):
     pdir = tmp_path / "probs"
     pdir.mkdir()
