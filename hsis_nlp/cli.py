@@ -391,6 +391,18 @@ def _gltf_line(out_dir, report):
             + ")\n")
 
 
+def _skin_options_of(args):
+    """The :class:`~hsis_nlp.pipeline.SkinOptions` fields the command line sets (its
+    defaults left to :func:`~hsis_nlp.pipeline.skin` where the flag is not given)."""
+    return dict(
+        refine=not args.no_refine, flat_solver=args.flat_solver,
+        flat_options=_key_values(args.flat_option, "--flat-option"),
+        outlier_fraction=args.outlier_fraction, seed=args.seed, mves_rounds=args.mves_rounds,
+        max_influences=args.max_influences, rigid=args.rigid,
+        **{k: v for k, v in (("mves_time_limit", args.mves_time_limit),
+                             ("refine_tol", args.refine_tol)) if v is not None})
+
+
 def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=None, anim=None):
     """Run the pipeline, then write rig.npz, rig.glb (when glTF can hold the rig; see
     hsis_nlp.export), report.json, the pictures (and poses/) into ``out`` together.
@@ -409,14 +421,7 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
     before = list(getattr(args, "_shown_warnings", []))  # e.g. the mesh loader's
     rig, report = skin(
         rest, faces, poses, handles=args.handles, target_e_rms=args.target_erms,
-        refine=not args.no_refine,
-        flat_solver=args.flat_solver, flat_options=_key_values(args.flat_option, "--flat-option"),
-        outlier_fraction=args.outlier_fraction, seed=args.seed,
-        progress=_progress(args.quiet), problems_out=problems, mves_rounds=args.mves_rounds,
-        max_influences=args.max_influences, rigid=args.rigid,
-        **{k: v for k, v in (("mves_time_limit", args.mves_time_limit),
-                             ("refine_tol", args.refine_tol)) if v is not None},
-    )
+        progress=_progress(args.quiet), problems_out=problems, **_skin_options_of(args))
     report["inputs"] = pose_sources or {}
     import shlex
 
@@ -532,7 +537,14 @@ def _demo(args):
     out = Path(args.out)
     anim_out = OutputDir(out / "animation", "-o")
     res_out = OutputDir(out / "result", "-o")
+    from .pipeline import check_inputs, skin_options
+
+    # every option and H checked before the example is written (skin checks them again)
+    skin_options(handles=2 if args.handles == "auto" else args.handles,
+                 **_skin_options_of(args))
     anim = demo_animation(seed=args.seed)
+    if args.handles != "auto":
+        check_inputs(anim.rest, anim.poses, anim.faces, args.handles)
     anim_names = (["rest.obj", "rig.npz"]
                   + [f"poses/{n}" for n in _pose_file_names(len(anim.poses))])
     anim_out.check(anim_names)

@@ -204,6 +204,42 @@ class SkinOptions:
     shippable_warmup_iter: int = None
 
 
+def _is_count(v):
+    return not isinstance(v, bool) and isinstance(v, (int, np.integer)) and v >= 0
+
+
+def _check_numbers(opts):
+    """Refuse, before any work, a seed, tolerance, count or time limit that means nothing
+    (negative, NaN, not a number): each would fail deep in a stage or silently skip it."""
+    def real(v):
+        return not isinstance(v, bool) and isinstance(v, (int, float, np.number))
+
+    checks = [
+        ("seed", "--seed", opts.seed, _is_count(opts.seed), "an integer >= 0"),
+        ("refine_tol", "--refine-tol", opts.refine_tol,
+         real(opts.refine_tol) and 0 <= opts.refine_tol < np.inf,
+         f"a fraction >= 0 (default {REFINE_TOL:g})"),
+        ("refine_max_iter", None, opts.refine_max_iter, _is_count(opts.refine_max_iter),
+         "an integer >= 0"),
+        ("mves_time_limit", "--mves-time-limit", opts.mves_time_limit,
+         real(opts.mves_time_limit) and opts.mves_time_limit >= 0,
+         f"seconds >= 0 (default {MVES_TIME_LIMIT:g}; inf for none, 0 for one round)"),
+        ("shippable_tol", None, opts.shippable_tol,
+         real(opts.shippable_tol) and 0 <= opts.shippable_tol < np.inf,
+         f"a fraction >= 0 (default {SHIPPABLE_TOL:g})"),
+        ("shippable_max_iter", None, opts.shippable_max_iter,
+         opts.shippable_max_iter is None or _is_count(opts.shippable_max_iter),
+         "an integer >= 0 or None (the default)"),
+        ("shippable_warmup_iter", None, opts.shippable_warmup_iter,
+         opts.shippable_warmup_iter is None or _is_count(opts.shippable_warmup_iter),
+         "an integer >= 0 or None (the default)"),
+    ]
+    for name, flag, value, ok, what in checks:
+        if not ok:  # (NaN fails every comparison)
+            raise HsisError(f"{name}{f' ({flag})' if flag else ''}: expected {what}, "
+                            f"got {value!r}")
+
+
 def skin_options(**given):
     """A :class:`SkinOptions` of keyword arguments; an unknown name is refused with the closest.
 
@@ -242,6 +278,7 @@ def skin_options(**given):
         raise HsisError(f"outlier_fraction (--outlier-fraction): expected a fraction of the "
                         f"flat points in [0, 1) (e.g. 0.01 for a noisy capture, 0 for none), "
                         f"got {f!r}")
+    _check_numbers(opts)
     check_options(opts.flat_solver, flat_options(opts))
     if opts.mves_options:  # IPOPT's options, for every IPOPT solve of the MVES
         check_options("ipopt", opts.mves_options)
@@ -659,6 +696,11 @@ def shippable_stage(values, options, log):
     H = fit.w.shape[1]
     K = H if options.max_influences is None else min(int(options.max_influences), H)
     kind = "rigid" if options.rigid else "affine"
+    if options.max_influences is not None and options.max_influences > H and not options.rigid:
+        log.warn("shippable", f"max_influences {options.max_influences} is more than the {H} "
+                 f"handles: every vertex may use all {H}, so the rig is dense, from the "
+                 "shippable rigs' flat; leave out max_influences (--max-influences) for the "
+                 "dense default, whose flat is lower")
     log.say("shippable", f"at most {K} influences, {kind} handles")
     _load_kernels(log)
     max_iter = options.shippable_max_iter

@@ -82,6 +82,46 @@ def test_outlier_fraction_out_of_range(small, tmp_path, capsys, no_work, value):
         skin_options(outlier_fraction=float(value))
 
 
+@pytest.mark.parametrize("flag, value, words", [
+    ("--seed", "-1", "seed (--seed): expected an integer >= 0, got -1"),
+    ("--refine-tol", "-1", "refine_tol (--refine-tol): expected a fraction >= 0"),
+    ("--refine-tol", "nan", "refine_tol (--refine-tol): expected a fraction >= 0"),
+    ("--mves-time-limit", "-1", "mves_time_limit (--mves-time-limit): expected seconds >= 0"),
+    ("--mves-time-limit", "nan", "mves_time_limit (--mves-time-limit): expected seconds >= 0"),
+])
+def test_meaningless_numbers_are_refused_before_the_stages(small, tmp_path, capsys, no_work,
+                                                           flag, value, words):
+    paths = write_animation(tmp_path / "a", small)
+    code = main(["skin", str(paths.rest), str(tmp_path / "a" / "poses"), "-H", "3",
+                 "-o", str(tmp_path / "out"), "-q", flag, value])
+    assert code == 2
+    assert words in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("options", [{"seed": 1.5}, {"seed": True}, {"refine_max_iter": -1},
+                                     {"shippable_tol": float("inf")},
+                                     {"shippable_max_iter": -3}, {"shippable_warmup_iter": 2.5}])
+def test_skin_options_refuse_meaningless_numbers(options):
+    (name, value), = options.items()
+    with pytest.raises(HsisError, match=rf"^{name}.*: expected .*, got {value!r}$"):
+        skin_options(**options)
+
+
+@pytest.mark.parametrize("extra", [["-H", "1"], ["-H", "50"], ["--seed", "-1"],
+                                   ["--flat-option", "nosuch=1"]])
+def test_demo_writes_nothing_before_a_refusal(tmp_path, capsys, no_work, extra):
+    assert main(["demo", "-o", str(tmp_path / "dm"), "-q", *extra]) == 2
+    assert "hsis: error:" in capsys.readouterr().err
+    assert not (tmp_path / "dm").exists()
+
+
+def test_more_influences_than_handles_warns(small):
+    rig, report = skin(small.rest, small.faces, small.poses, handles=3, max_influences=5)
+    assert rig.weights.shape[1] == 3
+    assert any("max_influences 5 is more than the 3 handles" in w for w in report["warnings"])
+
+
 def _copy_problem(tmp_path, stem="tube-h3-weights"):
     import shutil
 
