@@ -674,6 +674,13 @@ def _key_values(items, arg="--option"):
     return out
 
 
+def _time_limit(seconds):
+    """``--time-limit``: seconds >= 0 (0 for none, then None), checked before any work."""
+    if seconds is not None and not 0 <= seconds < float("inf"):
+        raise HsisError(f"--time-limit: expected seconds >= 0 (0 for none), got {seconds}")
+    return seconds or None
+
+
 def _solve_arguments(parser):
     parser.add_argument("file", metavar="FILE", help="problem manifest (.json) or recipe")
     parser.add_argument(
@@ -686,7 +693,8 @@ def _solve_arguments(parser):
         help="a solver option (repeatable), e.g. max_iter=200 or maxtime=60",
     )
     parser.add_argument("--time-limit", type=float, metavar="SECONDS",
-                        help="wall-time limit, passed as the back-end's own option")
+                        help="wall-time limit, passed as the back-end's own option "
+                        "(0 or none given: the back-end's own default)")
     parser.add_argument("--out", metavar="JSON", help="write the Result (with x) as JSON")
 
 
@@ -739,7 +747,8 @@ def _solve(args):
         # never the manifest or the NPZ it names, even where hsis wrote them
         check_output_file(args.out, "--out", inputs=input_files(args.file))
     # the solver and its options are checked before the problem is loaded
-    opts = solver_options(args.solver, {args.solver: _key_values(args.option)}, args.time_limit)
+    opts = solver_options(args.solver, {args.solver: _key_values(args.option)},
+                          _time_limit(args.time_limit))
     problem = load_problem(args.file)
     result = solve(problem, parse_spec(args.solver)[0], opts)
     ref = check_reference(problem, result)
@@ -801,10 +810,23 @@ def _compare(args):
             except ImportError:
                 raise HsisError("--out: the plots need matplotlib, which is not installed; "
                                 "pip install matplotlib, or give --no-plots") from None
-    if args.time_limit is not None and not args.time_limit >= 0:
-        raise HsisError(f"--time-limit: expected seconds >= 0 (0 for none), "
-                        f"got {args.time_limit}")
-    time_limit = args.time_limit or None
+    time_limit = _time_limit(args.time_limit)
+    # every solver and its options checked before the first solve (a bad one would
+    # only show as an error row after all the others had run)
+    from .backends import parse_solver
+    from .compare import parse_spec, solver_options
+
+    names = set()
+    for s in solvers:
+        name = parse_spec(s)[0]
+        names.update([s, name, parse_solver(name)[0]])
+    for target in options:
+        if target not in names:
+            raise HsisError(f"--option {target}/...: {target!r} is none of the solvers "
+                            f"({', '.join(solvers)}); name one of them, or leave out "
+                            "'SOLVER/' to give the option to every solver")
+    for s in solvers:
+        solver_options(s, options, time_limit)
     problems = [load_problem(f) for f in args.files]
     if out is not None:
         from .compare import output_names, problem_label

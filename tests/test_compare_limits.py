@@ -5,6 +5,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from hsis_nlp.cli import build_parser, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,6 +50,37 @@ def test_time_limit_zero_means_none(tmp_path, capsys):
 def test_negative_time_limit_is_refused(capsys):
     assert main(["compare", str(PROBLEMS / "tube-h3-weights.json"), "--time-limit", "-1"]) == 2
     assert "--time-limit: expected seconds >= 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--solvers", "bogus,ipopt"], "unknown back-end 'bogus'"),
+    (["--solvers", "ipopt[max_iter=abc]"], "option max_iter must be an integer, got 'abc'"),
+    (["--solvers", "ipopt", "--option", "bogus=1"], "ipopt: unknown option 'bogus'"),
+    (["--solvers", "ipopt", "--option", "tol=-1"], "option tol must be > 0 (IPOPT's range)"),
+    (["--solvers", "ipopt", "--option", "nlopt/maxeval=5"], "'nlopt' is none of the solvers"),
+    (["--solvers", "ipopt", "--time-limit", "nan"], "--time-limit: expected seconds >= 0"),
+])
+def test_solvers_and_options_are_checked_before_the_first_solve(monkeypatch, capsys, extra,
+                                                                  words):
+    import hsis_nlp.compare as compare
+
+    monkeypatch.setattr(compare, "solve", lambda *a, **k: pytest.fail("a solve started"))
+    assert main(["compare", str(PROBLEMS / "tube-h3-weights.json"), *extra]) == 2
+    assert words in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--time-limit", "-1"], "--time-limit: expected seconds >= 0 (0 for none), got -1"),
+    (["--time-limit", "nan"], "--time-limit: expected seconds >= 0 (0 for none), got nan"),
+    (["--option", "max_iter=-1"], "ipopt: option max_iter must be >= 0 (IPOPT's range)"),
+    (["--option", "bound_frac=0.7"], "option bound_frac must be > 0 and <= 0.5"),
+])
+def test_solve_refuses_out_of_range_values_before_the_solve(monkeypatch, capsys, extra, words):
+    import hsis_nlp.backends as backends
+
+    monkeypatch.setattr(backends, "solve", lambda *a, **k: pytest.fail("the solve started"))
+    assert main(["solve", str(PROBLEMS / "tube-h3-weights.json"), *extra]) == 2
+    assert words in capsys.readouterr().err
 
 
 def test_plots_without_matplotlib_are_refused_before_the_work(tmp_path, capsys, monkeypatch):

@@ -79,16 +79,8 @@ def _flush_c_stdout():
 
 
 @functools.lru_cache(maxsize=1)
-def ipopt_options():
-    """IPOPT's options, from IPOPT's own documentation of this build.
-
-    Returns
-    -------
-    dict of str to (str, tuple of str)
-        ``name -> (kind, values)``: kind ``"integer"``, ``"real"`` or
-        ``"string"``; ``values`` the valid settings of a string option
-        (empty when any string is valid). Empty if IPOPT printed nothing.
-    """
+def _documentation():
+    """The text of IPOPT's documentation of its options (this build's; empty if none)."""
     x = ca.MX.sym("x")
     opts = {"print_options_documentation": "yes", "print_options_mode": "doxygen",
             "print_advanced_options": "yes", "print_level": 5, "sb": "yes"}
@@ -115,6 +107,21 @@ def ipopt_options():
         os.close(saved)
         os.close(fd)
         os.unlink(path)
+    return text
+
+
+@functools.lru_cache(maxsize=1)
+def ipopt_options():
+    """IPOPT's options, from IPOPT's own documentation of this build.
+
+    Returns
+    -------
+    dict of str to (str, tuple of str)
+        ``name -> (kind, values)``: kind ``"integer"``, ``"real"`` or
+        ``"string"``; ``values`` the valid settings of a string option
+        (empty when any string is valid). Empty if IPOPT printed nothing.
+    """
+    text = _documentation()
     out = {}
     for block in text.split("\\anchor OPT_")[1:]:
         name = block.split(None, 1)[0]
@@ -123,6 +130,46 @@ def ipopt_options():
         values = tuple(v for v in re.findall(r"^ - ([^:\s]+):", block, flags=re.M))
         out[name] = (kind, () if "*" in values else values)
     return out
+
+
+#: a bound of IPOPT's documented range: "0 < tol", "0 &le; max_iter", "0 < x &le; 1"
+_BOUND = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(<|&le;)"
+
+
+@functools.lru_cache(maxsize=1)
+def ipopt_ranges():
+    """The valid ranges of IPOPT's numeric options, from its documentation.
+
+    Returns
+    -------
+    dict of str to (float, bool, float, bool)
+        ``name -> (low, low_strict, high, high_strict)`` (infinite where
+        unbounded) for every integer or real option with a documented range.
+    """
+    out = {}
+    for block in _documentation().split("\\anchor OPT_")[1:]:
+        name = block.split(None, 1)[0]
+        m = re.search(r"The valid range for this (?:integer|real) option is (.*?) and its "
+                      r"default", block, flags=re.S)
+        if not m or m.group(1).strip() == "unrestricted":
+            continue
+        text = " ".join(m.group(1).split())
+        lo = re.match(_BOUND + r"\s*" + re.escape(name), text)
+        hi = re.search(re.escape(name) + r"\s*(<|&le;)\s*([-+]?(?:\d+\.?\d*|\.\d+)"
+                       r"(?:[eE][-+]?\d+)?)", text)
+        out[name] = (float(lo.group(1)) if lo else -np.inf, bool(lo) and lo.group(2) == "<",
+                     float(hi.group(2)) if hi else np.inf, bool(hi) and hi.group(1) == "<")
+    return out
+
+
+def _range_words(bounds):
+    lo, lo_strict, hi, hi_strict = bounds
+    words = []
+    if np.isfinite(lo):
+        words.append(f"{'>' if lo_strict else '>='} {lo:g}")
+    if np.isfinite(hi):
+        words.append(f"{'<' if hi_strict else '<='} {hi:g}")
+    return " and ".join(words)
 
 
 def check_options(options, algorithm=None):
@@ -156,6 +203,15 @@ def check_options(options, algorithm=None):
             raise SolverError(f"ipopt: option {key} must be a string"
                               + (f" (one of {', '.join(values)})" if values else "")
                               + f", got {v!r}")
+        if number and kind in ("integer", "real"):
+            lo, lo_strict, hi, hi_strict = ipopt_ranges().get(key, (-np.inf, False,
+                                                                   np.inf, False))
+            inside = ((v > lo if lo_strict else v >= lo) and (v < hi if hi_strict else v <= hi))
+            if not inside:  # NaN too
+                bounds = ipopt_ranges().get(key)
+                raise SolverError(f"ipopt: option {key} must be "
+                                  + (_range_words(bounds) if bounds else "a number")
+                                  + f" (IPOPT's range), got {v!r}")
         if kind == "string" and values and v not in values:
             raise SolverError(f"ipopt: option {key} must be one of {', '.join(values)}, got "
                               f"{v!r}{closest_name(v, values)}")
