@@ -353,6 +353,20 @@ def test_varpro_refuses_other_stages_and_bad_options():
     assert r.options["max_iter"] == 2 and r.options["max_time"] == 30.0
 
 
+@pytest.mark.parametrize("options, words", [
+    ({"max_iter": -100}, "alternating: max_iter must be an integer >= 0, got -100"),
+    ({"max_time": -1}, "alternating: max_time must be a finite number >= 0, got -1.0"),
+    ({"tol": "nan"}, "alternating: tol must be a finite number >= 0, got nan"),
+    ({"atol": -1}, "alternating: atol must be a finite number >= 0, got -1.0"),
+    ({"principal_rtol": float("inf")}, "principal_rtol must be a finite number >= 0, got inf"),
+    ({"seed": -1}, "alternating: seed must be an integer >= 0, got -1"),
+])
+def test_alternating_refuses_values_that_mean_nothing(options, words):
+    with pytest.raises(SolverError) as e:
+        solve(synthetic("closest_flat"), "alternating", options)
+    assert words in str(e.value)
+
+
 @pytest.mark.parametrize("method", ["lbfgs", "gauss-newton"])
 def test_varpro_converges_to_the_optimum(method):
     problem = synthetic("closest_flat")

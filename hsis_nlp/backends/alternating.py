@@ -28,7 +28,7 @@ from ..flat_data import FlatData, total_energy
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
-from .options import check_options as _check_options
+from .options import check_nonnegative, check_options as _check_options
 
 #: every option and its default (see :func:`solve`)
 DEFAULTS = {"max_iter": 1000, "tol": 1e-8, "atol": 1e-15, "max_time": 600.0,
@@ -49,6 +49,7 @@ def accepts(problem, algorithm=None):
 def check_options(options, algorithm=None):
     """:data:`DEFAULTS` under ``options``, checked (SolverError naming a bad option)."""
     opts = _check_options("alternating", options, DEFAULTS)
+    check_nonnegative("alternating", opts, DEFAULTS)
     if not 0.0 <= opts["warmup_fraction"] <= 1.0:
         raise SolverError(f"alternating: warmup_fraction must be in [0, 1], got "
                           f"{opts['warmup_fraction']}")

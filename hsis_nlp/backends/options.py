@@ -106,3 +106,19 @@ def check_options(solver, options, defaults, optional=None):
             raise SolverError(f"{solver}: option {key} must be {_WHAT.get(kind, kind.__name__)}, "
                               f"got {value!r}") from None
     return out
+
+
+def check_nonnegative(solver, opts, defaults):
+    """Refuse a negative count or a negative or non-finite number in ``opts``.
+
+    Every option whose default in ``defaults`` is an ``int`` (not a bool) must
+    be ``>= 0``, every one whose default is a ``float`` finite and ``>= 0``:
+    the iteration counts, tolerances, fractions and time limits of the
+    structured back-ends, which would otherwise skip the solve or never stop.
+    """
+    for key, default in defaults.items():
+        v = opts.get(key)
+        if type(default) is int and v < 0:
+            raise SolverError(f"{solver}: {key} must be an integer >= 0, got {v!r}")
+        if type(default) is float and (not np.isfinite(v) or v < 0):
+            raise SolverError(f"{solver}: {key} must be a finite number >= 0, got {v!r}")

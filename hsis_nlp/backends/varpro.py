@@ -73,7 +73,7 @@ from ..flat_data import MIN_PART_VERTICES, PARTS, FlatData, total_energy
 from ..errors import SolverError
 from ..problem import BilinearLSQ
 from ..result import Result, Status
-from .options import check_options as _check_options
+from .options import check_nonnegative, check_options as _check_options
 
 DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
             "memory": 1, "als_warmup_iter": 50, "als_warmup_fraction": 0.25,
@@ -85,9 +85,6 @@ DEFAULTS = {"method": "lbfgs", "max_iter": 3000, "tol": 1e-6, "max_time": 600.0,
 #: the option that limits the wall time (seconds)
 TIME_OPTION = "max_time"
 METHODS = ("lbfgs", "gauss-newton")
-#: the integer and the real-valued options (by their defaults' types), range-checked
-_INT = tuple(k for k, v in DEFAULTS.items() if type(v) is int)
-_FLOAT = tuple(k for k, v in DEFAULTS.items() if type(v) is float)
 #: relative ridge on each M_i^T M_i (as the closest-flat problem's)
 RIDGE = 1e-12
 #: a failed line search where one more ALS half-step would lower E by at most
@@ -112,12 +109,7 @@ def check_options(options, algorithm=None):
     then the ranges.
     """
     opts = _check_options("varpro", options, DEFAULTS)
-    for k in _INT:
-        if opts[k] < 0:
-            raise SolverError(f"varpro: {k} must be an integer >= 0, got {opts[k]!r}")
-    for k in _FLOAT:
-        if not np.isfinite(opts[k]) or opts[k] < 0:
-            raise SolverError(f"varpro: {k} must be a finite number >= 0, got {opts[k]!r}")
+    check_nonnegative("varpro", opts, DEFAULTS)
     if opts["method"] not in METHODS:
         raise SolverError(f"varpro: method must be one of {', '.join(METHODS)}, "
                           f"got {opts['method']!r}")
