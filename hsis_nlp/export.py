@@ -407,6 +407,13 @@ def glb_bytes(rest, faces, rig, fps=24.0, up="y", name="hsis"):
         raise ExportError(f"fps: expected a positive number, got {fps!r}") from None
     if not (np.isfinite(fps) and fps > 0):
         raise ExportError(f"fps: expected a positive number, got {fps!r}")
+    with np.errstate(over="ignore", under="ignore"):
+        key_times = (np.arange(rig.n_poses, dtype=np.float64) / fps).astype(np.float32)
+    if not (np.isfinite(key_times).all() and (np.diff(key_times) > 0).all()):
+        # glTF keeps keyframe times as float32, finite and strictly increasing
+        raise ExportError(f"fps: {fps:g} poses per second puts the {rig.n_poses} keyframes at "
+                          "times that glTF's 32-bit floats cannot hold apart (they overflow "
+                          "or coincide); use a usual rate such as 24 or 30")
     if up not in ("y", "z"):
         raise ExportError(f"up: expected 'y' or 'z' (the input's up axis), got {up!r}")
 
@@ -452,7 +459,7 @@ def glb_bytes(rest, faces, rig, fps=24.0, up="y", name="hsis"):
     ibm[:, :3, 3] = -centre
     ibm_acc = b.add(ibm.transpose(0, 2, 1).reshape(H, 16), "MAT4", _FLOAT)
 
-    times = b.add(np.arange(P, dtype=np.float64) / fps, "SCALAR", _FLOAT, bounds=True)
+    times = b.add(key_times, "SCALAR", _FLOAT, bounds=True)
     samplers, channels = [], []
 
     def animate(node, path, values):

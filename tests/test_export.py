@@ -223,6 +223,15 @@ def test_fps_sets_the_key_times(cases):
     np.testing.assert_allclose(times, np.arange(rig.n_poses) / 30.0, rtol=1e-6)
 
 
+@pytest.mark.parametrize("fps", [1e-300, 1e300])
+def test_fps_whose_key_times_float32_cannot_hold_is_refused(cases, fps):
+    # 1e-300: the times overflow float32 (the accessor's max was Infinity, not JSON);
+    # 1e300: they all round to 0, not strictly increasing as glTF requires
+    rest, faces, rig = cases["rigid_k4"]
+    with pytest.raises(ExportError, match="glTF's 32-bit floats cannot hold apart"):
+        glb_bytes(rest, faces, rig, fps=fps)
+
+
 def test_write_is_atomic_and_refusal_writes_nothing(cases, tmp_path):
     rest, faces, rig = cases["rigid_k4"]
     path = write_glb(tmp_path / "a.glb", rest, faces, rig)
