@@ -18,6 +18,7 @@ code argparse uses for usage errors), without a traceback.
 """
 
 import argparse
+import errno
 import json
 import sys
 import warnings
@@ -893,7 +894,9 @@ def main(argv=None):
     -------
     int
         The exit code: 0 on success, 2 on bad input (an ``HsisError``,
-        reported as ``hsis: error: <message>`` on stderr). Usage errors
+        reported as ``hsis: error: <message>`` on stderr), 1 when the system
+        refuses a write or read (an ``OSError``, such as a full disk), 130 on
+        Ctrl-C. Usage errors
         exit through argparse (``SystemExit(2)``). Warnings are printed as
         ``hsis: warning: <message>``.
     """
@@ -915,6 +918,13 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("hsis: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # the system's refusal (a full disk, a lost mount), not bad input
+        where = f" ({exc.filename})" if exc.filename else ""
+        hint = ("free some space and run again" if exc.errno == errno.ENOSPC
+                else "check the file system and run again")
+        print(f"hsis: error: {exc.strerror or exc}{where}; no file is left half-written "
+              f"(each is written whole or not at all): {hint}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

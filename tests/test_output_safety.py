@@ -306,3 +306,22 @@ def test_python_dash_m_exits_with_the_code(tmp_path):
                         str(PROBLEMS / "tube-h3-weights.json"), "--out", str(tmp_path)],
                        capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 2 and "is a folder; give a file name" in r.stderr
+
+
+def test_a_full_disk_is_an_error_message_and_leaves_no_output(anim_files, tmp_path, capsys,
+                                                             monkeypatch):
+    import errno
+
+    import hsis_nlp.pictures as pictures
+
+    def full(path_of, *a, **k):
+        path_of("regions.png").write_bytes(b"half")  # a part written, then the disk is full
+        raise OSError(errno.ENOSPC, "No space left on device", str(path_of("regions.png")))
+
+    monkeypatch.setattr(pictures, "write_pictures", full)
+    out = tmp_path / "out"
+    assert _skin(anim_files, out) == 1
+    err = capsys.readouterr().err
+    assert "hsis: error: No space left on device (" in err and "free some space" in err
+    assert "Traceback" not in err
+    assert not out.exists() or not [p for p in out.rglob("*") if p.is_file()]
