@@ -431,7 +431,12 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
     # every warning printed, the loader's included, is in report.json
     report["warnings"] = merge(before, report.get("warnings", []))
     gltf = _gltf_of(rest, faces, rig, report)
-    with out.batch(replace_stale=["poses"] if getattr(args, "write_poses", False) else ()) as b:
+    from .pictures import NAMES as PICTURES
+
+    # what an earlier run wrote here and this one does not (poses of a longer animation or
+    # of a run with --write-poses, pictures before --no-pictures, a rig.glb glTF cannot
+    # hold now) goes, where unchanged since: it would not belong to the new rig
+    with out.batch(replace_stale=["poses", "rig.glb", *PICTURES]) as b:
         save_rig(b.path("rig.npz"), rig)
         if gltf is not None:
             b.write_bytes("rig.glb", gltf)
@@ -453,8 +458,6 @@ def _run_skin(rest, faces, poses, args, out, pose_sources=None, problems_out=Non
             report["summary"]["warnings"] = list(report["warnings"])
         b.write_text("report.json", json.dumps(jsonable(report), indent=1))
         out_written = list(b.staged)
-    if gltf is None and out.owns("rig.glb"):  # an earlier run's, of another rig
-        (out.path / "rig.glb").unlink()
     if problems:
         from .problem_file import problem_stem, save_problem
 

@@ -267,9 +267,9 @@ class OutputDir:
         Parameters
         ----------
         replace_stale : iterable of str
-            Sub-folders (``"poses"``) whose files from an earlier run of
-            hsis, not written again in this batch, are removed (only files
-            the record lists, unchanged).
+            Sub-folders (``"poses"``) and file names (``"rig.glb"``) whose
+            files from an earlier run of hsis, not written again in this
+            batch, are removed (only files the record lists, unchanged).
 
         Yields
         ------
@@ -287,9 +287,10 @@ class OutputDir:
                 os.chmod(tmp, _FILE_MODE)
                 os.replace(tmp, self.path / name)
                 files[name] = file_sha256(self.path / name)
-            for folder in replace_stale:
-                prefix = Path(folder).as_posix().rstrip("/") + "/"
-                for name in [n for n in files if n.startswith(prefix) and n not in b.staged]:
+            for stale in replace_stale:
+                stale = Path(stale).as_posix().rstrip("/")
+                for name in [n for n in files if (n == stale or n.startswith(stale + "/"))
+                             and n not in b.staged]:
                     if self.owns(name):
                         os.unlink(self.path / name)
                     del files[name]

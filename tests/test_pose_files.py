@@ -126,3 +126,12 @@ def test_cli_write_poses_keeps_names_and_says_what_it_wrote(tmp_path, capsys):
     code = main(["skin", str(paths.rest), str(paths.poses[0].parent), "-H", "3",
                  "-o", str(tmp_path / "np"), "-q", "--no-pictures"])
     assert code == 0 and not list((tmp_path / "np").glob("*.png"))
+    # a rerun into OUT without the pictures and the poses: the earlier run's, which would
+    # not belong to the new rig, go (hsis wrote them, unchanged); a file of the user's stays
+    (out / "poses" / "NOTES.txt").write_text("mine")
+    code = main(["skin", str(paths.rest), str(paths.poses[0].parent), "-H", "2", "-o", str(out),
+                 "-q", "--no-pictures"])
+    assert code == 0
+    assert sorted(p.name for p in out.iterdir() if p.name != ".hsis-written.json") == [
+        "poses", "report.json", "rig.glb", "rig.npz"]
+    assert [p.name for p in (out / "poses").iterdir()] == ["NOTES.txt"]
