@@ -745,7 +745,7 @@ def _solve(args):
     from .compare import parse_spec, solver_options
     from .problem_file import check_reference, input_files, load_problem
 
-    if args.out:
+    if args.out is not None:
         from .output import check_output_file
 
         # never the manifest or the NPZ it names, even where hsis wrote them
@@ -757,7 +757,7 @@ def _solve(args):
     result = solve(problem, parse_spec(args.solver)[0], opts)
     ref = check_reference(problem, result)
     _print_result(problem, result, ref, sys.stdout)
-    if args.out:
+    if args.out is not None:
         d = json.loads(result.to_json())
         d["problem"] = problem.source
         d["stage"] = problem.stage
@@ -804,7 +804,7 @@ def _compare(args):
         for s in ([target] if slash else solvers):
             options.setdefault(s, {})[name] = value
     out = None
-    if args.out:
+    if args.out is not None:
         from .output import OutputDir
 
         out = OutputDir(args.out, "--out", inputs=args.files)
@@ -843,7 +843,7 @@ def _compare(args):
 
     rows = compare(problems, solvers, options, time_limit, progress=progress)
     sys.stdout.write(markdown_table(rows))
-    if args.out:
+    if args.out is not None:
         import shlex
 
         cmd = " ".join(["hsis compare", *args.files, "--solvers", shlex.quote(",".join(solvers))]

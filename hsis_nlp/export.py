@@ -520,6 +520,8 @@ def glb_bytes(rest, faces, rig, fps=24.0, up="y", name="hsis"):
 
 def check_glb_name(path, arg="path"):
     """``path`` as a Path; raises :class:`ExportError` unless it ends in ``.glb``."""
+    if not str(path).strip():
+        raise ExportError(f"{arg}: got an empty name; give a file name, e.g. rig.glb")
     path = Path(path)
     if path.suffix.lower() != ".glb":
         raise ExportError(

@@ -112,8 +112,11 @@ def check_folder(path, arg="output folder"):
     ------
     OutputError
         ``path`` is a file, a part of it is a file, or its nearest existing
-        folder cannot be written in.
+        folder cannot be written in, or ``path`` is empty.
     """
+    if not str(path).strip():
+        raise OutputError(f"{arg}: got an empty name; give a folder (it is made if missing), "
+                          "e.g. out")
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise OutputError(
@@ -412,6 +415,8 @@ def check_output_file(path, arg="output file", inputs=()):
     OutputDir
         The folder, for :func:`write_output_file`.
     """
+    if not str(path).strip():
+        raise OutputError(f"{arg}: got an empty name; give a file name, e.g. result.json")
     p = Path(path)
     if p.is_dir() or str(path).endswith(("/", os.sep)):
         raise OutputError(f"{arg} {p}: is a folder; give a file name, e.g. {p / 'result.json'}")

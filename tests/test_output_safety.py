@@ -325,3 +325,23 @@ def test_a_full_disk_is_an_error_message_and_leaves_no_output(anim_files, tmp_pa
     assert "hsis: error: No space left on device (" in err and "free some space" in err
     assert "Traceback" not in err
     assert not out.exists() or not [p for p in out.rglob("*") if p.is_file()]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["solve", str(PROBLEMS / "tube-h3-weights.json"), "--out", ""],
+     "--out: got an empty name; give a file name"),
+    (["compare", str(PROBLEMS / "tube-h3-weights.json"), "--solvers", "ipopt", "--out", ""],
+     "--out: got an empty name; give a folder"),
+    (["export", "rest.obj", "rig.npz", "-o", ""], "-o: got an empty name; give a file name"),
+])
+def test_an_empty_output_name_is_refused_not_ignored(argv, words, capsys, no_work):
+    assert main(argv) == 2
+    assert words in capsys.readouterr().err
+
+
+def test_skin_with_an_empty_output_name_writes_nothing_here(anim_files, tmp_path, capsys,
+                                                           no_work, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert _skin(anim_files, "") == 2
+    assert "-o: got an empty name; give a folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["anim"]
