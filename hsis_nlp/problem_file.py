@@ -523,6 +523,10 @@ def load_problem(path, cache=None):
     if m.get("format") == RECIPE_FORMAT:
         return load_problem(compile_recipe(manifest_path, cache=cache))
     builder = get_builder(m["stage"])
+    # the file's declaration, checked before the (possibly slow) build; a file without
+    # one keeps the builder's (stage, size)
+    recommended = (check_recommended(m["recommended_options"], "recommended_options")
+                   if "recommended_options" in m else None)
     npz_path = _npz_path(manifest_path, m["npz"])
     arrays = _read_npz(npz_path, m)
     inputs = {k[len(_INPUT_PREFIX):]: v for k, v in arrays.items() if k.startswith(_INPUT_PREFIX)}
@@ -551,10 +555,8 @@ def load_problem(path, cache=None):
     problem.x0 = np.asarray(x0, dtype=float).ravel().copy()
     if m.get("name"):
         problem.name = m["name"]
-    if "recommended_options" in m:
-        # the file's declaration; a file without one keeps the builder's (stage, size)
-        problem.recommended_options = check_recommended(m["recommended_options"],
-                                                        "recommended_options")
+    if recommended is not None:
+        problem.recommended_options = recommended
     problem.manifest = m
     problem.reference = m.get("reference")
     problem.source = str(manifest_path)

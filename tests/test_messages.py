@@ -165,6 +165,18 @@ def test_manifest_shape_that_disagrees_with_the_npz(tmp_path):
         load_problem(p)
 
 
+@pytest.mark.parametrize("ridge", ["abc", -1, float("inf")])
+def test_a_hand_edited_ridge_is_refused_by_the_builder(tmp_path, ridge):
+    # before: a TypeError from inside CasADi ("abc"), or NaN objectives (-1)
+    p = _copy_problem(tmp_path, "tube-h3-flat")
+    m = json.loads(p.read_text())
+    m["options"]["ridge"] = ridge
+    p.write_text(json.dumps(m))
+    with pytest.raises(ProblemError, match=r"the builder refused it: closest flat: ridge must "
+                                           r"be a finite number >= 0"):
+        load_problem(p)
+
+
 def test_non_ascii_file_name_under_the_c_locale(small, tmp_path):
     (path,) = write_obj_sequence(tmp_path, small.rest[None], small.faces, names=["résumé"])
     code = ("import sys; from hsis_nlp.mesh import load_mesh; "

@@ -414,6 +414,13 @@ def closest_flat_problem(rest, poses, n_handles, W0, ridge=1e-12, parallel="seri
         )
     if H < 2:
         raise ProblemError(f"closest flat: n_handles must be >= 2, got {H}")
+    if isinstance(ridge, bool) or not isinstance(ridge, (int, float, np.number)) \
+            or not 0 <= ridge < np.inf:
+        raise ProblemError(f"closest flat: ridge must be a finite number >= 0 (default 1e-12), "
+                           f"got {ridge!r}")
+    if parallel not in ("serial", "thread"):
+        raise ProblemError(f"closest flat: parallel must be 'serial' or 'thread', "
+                           f"got {parallel!r}")
     vb = homogeneous(rest)
     Y = stacked_positions(poses)
     P3 = 3 * P
