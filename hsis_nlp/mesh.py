@@ -996,6 +996,10 @@ def load_animation(rest, poses):
     """
     rest_path = _check_file(rest, "rest")
     V0, F0, scan0 = _load_mesh(rest_path, "rest")
+    if len(F0) == 0:  # before the poses are read: nothing can be skinned without faces
+        raise MeshError(f"rest: {rest_path} has {V0.shape[0]} vertices and no faces; hsis "
+                        "needs the rest pose as a triangle mesh (its one-rings): export it "
+                        "with its faces")
     n = V0.shape[0]
     files = _pose_files(poses)
     seen = {}

@@ -105,6 +105,14 @@ def test_missing_rest_file_names_argument(tmp_path, tet):
         load_animation(tmp_path / "nothere.obj", tet[1])
 
 
+def test_a_rest_mesh_without_faces_is_refused_before_the_poses(tmp_path, tet):
+    rest = write(tmp_path, "cloud.obj", obj_text(TET_V, F=[]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning first (it used to warn twice)
+        with pytest.raises(MeshError, match=r"rest: .*cloud\.obj has 4 vertices and no faces"):
+            load_animation(rest, tet[1])
+
+
 def test_directory_as_mesh(tmp_path):
     with pytest.raises(MeshError, match="is a directory, expected one mesh file"):
         load_mesh(tmp_path)
