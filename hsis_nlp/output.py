@@ -281,6 +281,7 @@ class OutputDir:
             ``open(name, mode)``.
         """
         b = Batch(self)
+        done = False
         try:
             yield b
             self.check(b.staged)
@@ -298,10 +299,13 @@ class OutputDir:
                         os.unlink(self.path / name)
                     del files[name]
             self._write_record(files)
+            done = True
         finally:
             for tmp in b.staged.values():
                 with contextlib.suppress(OSError):
                     os.unlink(tmp)
+            if not done:  # an error or Ctrl-C: no empty folder of this run's stays either
+                b.remove_made_folders()
 
     def adopt(self, names):
         """Add files a library writer just wrote here (after :meth:`check`) to the record."""
@@ -321,6 +325,22 @@ class Batch:
     def __init__(self, out):
         self.out = out
         self.staged = {}
+        self.made = []  # folders this batch created, parents first
+
+    def _make_folder(self, folder):
+        missing = []
+        f = folder
+        while not f.exists():
+            missing.append(f)
+            f = f.parent
+        folder.mkdir(parents=True, exist_ok=True)
+        self.made += reversed(missing)
+
+    def remove_made_folders(self):
+        """Remove the folders this batch created that are empty again (after a failure)."""
+        for folder in reversed(self.made):
+            with contextlib.suppress(OSError):  # not empty, or gone: left as it is
+                folder.rmdir()
 
     def path(self, name):
         """A temporary path for ``name`` (same folder, same suffix) to hand to a writer."""
@@ -329,7 +349,7 @@ class Batch:
             return Path(self.staged[rel])
         self.out.check([rel])
         final = self.out.path / rel
-        final.parent.mkdir(parents=True, exist_ok=True)
+        self._make_folder(final.parent)
         fd, tmp = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.",
                                    suffix=".tmp" + final.suffix)
         os.close(fd)

@@ -324,7 +324,7 @@ def test_a_full_disk_is_an_error_message_and_leaves_no_output(anim_files, tmp_pa
     err = capsys.readouterr().err
     assert "hsis: error: No space left on device (" in err and "free some space" in err
     assert "Traceback" not in err
-    assert not out.exists() or not [p for p in out.rglob("*") if p.is_file()]
+    assert not out.exists()  # nor the folder the run made for its files
 
 
 @pytest.mark.parametrize("argv, words", [
@@ -345,3 +345,17 @@ def test_skin_with_an_empty_output_name_writes_nothing_here(anim_files, tmp_path
     assert _skin(anim_files, "") == 2
     assert "-o: got an empty name; give a folder" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["anim"]
+
+
+def test_a_failed_batch_removes_the_folders_it_made_not_others(tmp_path):
+    from hsis_nlp.output import OutputDir
+
+    (tmp_path / "o" / "keep").mkdir(parents=True)
+    out = OutputDir(tmp_path / "o" / "new")
+    with pytest.raises(RuntimeError):
+        with out.batch() as b:
+            b.write_text("poses/1.obj", "x")
+            b.write_text("a.txt", "a")
+            raise RuntimeError("stop")
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == [
+        "o", "o/keep"]
