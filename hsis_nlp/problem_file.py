@@ -330,6 +330,11 @@ def read_manifest(path):
     ProblemError
         Missing or unreadable file, not JSON, unknown format or version.
     """
+    if Path(path).is_dir():
+        found = sorted(p.name for p in Path(path).glob("*.json"))[:3]
+        raise ProblemError(f"problem file: {path} is a folder; give one of its problem "
+                           "manifests (.json)"
+                           + (f", e.g. {Path(path) / found[0]}" if found else ""))
     manifest_path, _ = _paths(path)
     if not manifest_path.exists():
         raise ProblemError(f"problem file: {manifest_path} does not exist")
@@ -519,7 +524,7 @@ def load_problem(path, cache=None):
         object arrays, a checksum mismatch, or a rebuilt problem of another size.
     """
     manifest_path, _ = _paths(path)
-    m = read_manifest(manifest_path)
+    m = read_manifest(path)
     if m.get("format") == RECIPE_FORMAT:
         return load_problem(compile_recipe(manifest_path, cache=cache))
     builder = get_builder(m["stage"])

@@ -177,6 +177,13 @@ def test_a_hand_edited_ridge_is_refused_by_the_builder(tmp_path, ridge):
         load_problem(p)
 
 
+def test_a_folder_given_as_a_problem_file_is_named_as_a_folder(tmp_path):
+    _copy_problem(tmp_path)
+    with pytest.raises(ProblemError, match=r"is a folder; give one of its problem manifests "
+                                           r"\(\.json\), e.g. .*tube-h3-weights\.json"):
+        load_problem(tmp_path)
+
+
 def test_non_ascii_file_name_under_the_c_locale(small, tmp_path):
     (path,) = write_obj_sequence(tmp_path, small.rest[None], small.faces, names=["résumé"])
     code = ("import sys; from hsis_nlp.mesh import load_mesh; "
