@@ -18,8 +18,10 @@ code argparse uses for usage errors), without a traceback.
 """
 
 import argparse
+import contextlib
 import errno
 import json
+import os
 import sys
 import warnings
 from dataclasses import dataclass
@@ -678,10 +680,26 @@ def _key_values(items, arg="--option"):
     return out
 
 
+def _option_target(item):
+    """``"SOLVER/KEY=VALUE"`` -> ``(SOLVER, "KEY=VALUE")``, ``(None, item)`` without one.
+
+    SOLVER may be a spec with options of its own, ``ipopt[tol=1e-9]/max_iter=5``:
+    it then ends at its ``]/``; else at the first ``/`` before the first ``=``.
+    """
+    eq = item.find("=")
+    bracket = item.find("[")
+    if 0 <= bracket < (eq if eq >= 0 else len(item)) and "]/" in item:
+        cut = item.index("]/") + 1
+    else:
+        cut = item.find("/", 0, eq if eq >= 0 else len(item))
+    return (item[:cut], item[cut + 1:]) if cut > 0 else (None, item)
+
+
 def _time_limit(seconds):
     """``--time-limit``: seconds >= 0 (0 for none, then None), checked before any work."""
     if seconds is not None and not 0 <= seconds < float("inf"):
-        raise HsisError(f"--time-limit: expected seconds >= 0 (0 for none), got {seconds}")
+        raise HsisError(f"--time-limit: expected finite seconds >= 0 (0 for none), "
+                        f"got {seconds}")
     return seconds or None
 
 
@@ -799,10 +817,11 @@ def _compare(args):
     if not solvers:
         raise HsisError("--solvers: give at least one solver, e.g. ipopt,nlopt:LD_SLSQP")
     options = {}
-    for key, value in _key_values(args.option).items():
-        target, slash, name = key.rpartition("/")
-        for s in ([target] if slash else solvers):
-            options.setdefault(s, {})[name] = value
+    for item in args.option:
+        target, item = _option_target(item)
+        for name, value in _key_values([item]).items():
+            for s in ([target] if target else solvers):
+                options.setdefault(s, {})[name] = value
     out = None
     if args.out is not None:
         from .output import OutputDir
@@ -885,6 +904,11 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
     print(f"hsis: warning: {message}", file=sys.stderr if file is None else file)
 
 
+#: the OSErrors that are the system's refusal of a write or read, said in one line
+_SYSTEM_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS, errno.EACCES,
+                  errno.EPERM, errno.ESTALE, errno.EFBIG, errno.EMFILE, errno.ENFILE}
+
+
 def main(argv=None):
     """Run ``hsis``.
 
@@ -898,8 +922,8 @@ def main(argv=None):
     int
         The exit code: 0 on success, 2 on bad input (an ``HsisError``,
         reported as ``hsis: error: <message>`` on stderr), 1 when the system
-        refuses a write or read (an ``OSError``, such as a full disk), 130 on
-        Ctrl-C. Usage errors
+        refuses a write or read (an ``OSError`` such as a full disk), 130 on
+        Ctrl-C, 141 when the reader of the output goes away. Usage errors
         exit through argparse (``SystemExit(2)``). Warnings are printed as
         ``hsis: warning: <message>``.
     """
@@ -921,7 +945,13 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("hsis: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of the output went away (hsis ... | head)
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as exc:  # the system's refusal (a full disk, a lost mount), not bad input
+        if exc.errno not in _SYSTEM_ERRNOS:
+            raise  # a bug's OSError keeps its traceback
         where = f" ({exc.filename})" if exc.filename else ""
         hint = ("free some space and run again" if exc.errno == errno.ENOSPC
                 else "check the file system and run again")

@@ -132,6 +132,23 @@ def check_folder(path, arg="output folder"):
     return p
 
 
+def _holds(path, digest):
+    """True if the file ``path`` has the content of ``digest`` (a record entry: a sha256,
+    or a list of them, any of which counts; None: no entry)."""
+    if digest is None or not path.is_file():
+        return False
+    try:
+        return file_sha256(path) in (digest if isinstance(digest, list) else [digest])
+    except OSError:
+        return False
+
+
+def _under(name, entries):
+    """True if the relative ``name`` is one of ``entries`` or in one of those folders."""
+    return any(name == e or name.startswith(e + "/")
+               for e in (Path(e).as_posix().rstrip("/") for e in entries))
+
+
 def _same_file(a, b):
     try:
         return os.path.samefile(a, b)
@@ -171,7 +188,12 @@ class OutputDir:
         return self.path / RECORD
 
     def record(self):
-        """The record: ``{relative path: sha256}`` of the files hsis wrote here."""
+        """The record: ``{relative path: sha256}`` of the files hsis wrote here.
+
+        While a batch replaces files, a file's entry is the list of its new and
+        old digests (either content is hsis's): a run stopped in between, or
+        by a full disk, leaves a record that still holds.
+        """
         try:
             data = json.loads(self._record_path().read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, ValueError):
@@ -179,18 +201,12 @@ class OutputDir:
         files = data.get("files") if isinstance(data, dict) else None
         if not isinstance(files, dict):
             return {}
-        return {str(k): str(v) for k, v in files.items()}
+        return {str(k): [str(d) for d in v] if isinstance(v, list) else str(v)
+                for k, v in files.items()}
 
     def owns(self, name):
         """True if ``name`` (relative) is a file hsis wrote here and nobody changed since."""
-        target = self.path / name
-        digest = self.record().get(Path(name).as_posix())
-        if digest is None or not target.is_file():
-            return False
-        try:
-            return file_sha256(target) == digest
-        except OSError:
-            return False
+        return _holds(self.path / name, self.record().get(Path(name).as_posix()))
 
     def _write_record(self, files):
         text = json.dumps({"format": _RECORD_FORMAT, "format_version": 1,
@@ -249,12 +265,7 @@ class OutputDir:
                     "there; move it away or choose another folder"
                 )
             if target.exists() or target.is_symlink():
-                digest = record.get(rel.as_posix())
-                ok = False
-                if digest is not None and target.is_file() and not target.is_symlink():
-                    with contextlib.suppress(OSError):
-                        ok = file_sha256(target) == digest
-                if not ok:
+                if target.is_symlink() or not _holds(target, record.get(rel.as_posix())):
                     raise OutputError(
                         f"{self.arg} {self.path}: {target} already exists and was not written "
                         "by hsis (or was changed since); hsis never overwrites a file it did "
@@ -287,18 +298,24 @@ class OutputDir:
             self.check(b.staged)
             self.path.mkdir(parents=True, exist_ok=True)
             files = self.record()
+            new = {name: file_sha256(tmp) for name, tmp in b.staged.items()}
+            stale = [n for n in files if n not in b.staged and _under(n, replace_stale)
+                     and not any(_same_file(self.path / n, i) for i in self.inputs)]
+            # first the record that takes both the old and the new content of each file
+            # replaced: a full disk fails here, before any file is replaced, and a stop
+            # between the replacements below leaves every file still hsis's
+            self._write_record({**files, **{
+                name: [d] + ([] if name not in files else
+                             files[name] if isinstance(files[name], list) else [files[name]])
+                for name, d in new.items()}})
             for name, tmp in b.staged.items():
                 os.chmod(tmp, _FILE_MODE)
                 os.replace(tmp, self.path / name)
-                files[name] = file_sha256(self.path / name)
-            for stale in replace_stale:
-                stale = Path(stale).as_posix().rstrip("/")
-                for name in [n for n in files if (n == stale or n.startswith(stale + "/"))
-                             and n not in b.staged]:
-                    if self.owns(name):
-                        os.unlink(self.path / name)
-                    del files[name]
-            self._write_record(files)
+            for name in stale:
+                if self.owns(name):
+                    os.unlink(self.path / name)
+                del files[name]
+            self._write_record({**files, **new})
             done = True
         finally:
             for tmp in b.staged.values():

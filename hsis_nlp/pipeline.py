@@ -222,8 +222,10 @@ def _check_numbers(opts):
         ("refine_max_iter", None, opts.refine_max_iter, _is_count(opts.refine_max_iter),
          "an integer >= 0"),
         ("mves_time_limit", "--mves-time-limit", opts.mves_time_limit,
-         real(opts.mves_time_limit) and opts.mves_time_limit >= 0,
-         f"seconds >= 0 (default {MVES_TIME_LIMIT:g}; inf for none, 0 for one round)"),
+         opts.mves_time_limit is None
+         or (real(opts.mves_time_limit) and opts.mves_time_limit >= 0),
+         f"seconds >= 0 (default {MVES_TIME_LIMIT:g}; None or inf for none, 0 for one "
+         "round)"),
         ("shippable_tol", None, opts.shippable_tol,
          real(opts.shippable_tol) and 0 <= opts.shippable_tol < np.inf,
          f"a fraction >= 0 (default {SHIPPABLE_TOL:g})"),

@@ -330,12 +330,12 @@ def read_manifest(path):
     ProblemError
         Missing or unreadable file, not JSON, unknown format or version.
     """
-    if Path(path).is_dir():
-        found = sorted(p.name for p in Path(path).glob("*.json"))[:3]
+    manifest_path, _ = _paths(path)
+    if Path(path).is_dir() and not manifest_path.is_file():
+        found = sorted(p.name for p in Path(path).glob("*.json"))[:1]
         raise ProblemError(f"problem file: {path} is a folder; give one of its problem "
                            "manifests (.json)"
                            + (f", e.g. {Path(path) / found[0]}" if found else ""))
-    manifest_path, _ = _paths(path)
     if not manifest_path.exists():
         raise ProblemError(f"problem file: {manifest_path} does not exist")
     try:
@@ -528,10 +528,6 @@ def load_problem(path, cache=None):
     if m.get("format") == RECIPE_FORMAT:
         return load_problem(compile_recipe(manifest_path, cache=cache))
     builder = get_builder(m["stage"])
-    # the file's declaration, checked before the (possibly slow) build; a file without
-    # one keeps the builder's (stage, size)
-    recommended = (check_recommended(m["recommended_options"], "recommended_options")
-                   if "recommended_options" in m else None)
     npz_path = _npz_path(manifest_path, m["npz"])
     arrays = _read_npz(npz_path, m)
     inputs = {k[len(_INPUT_PREFIX):]: v for k, v in arrays.items() if k.startswith(_INPUT_PREFIX)}
@@ -560,8 +556,10 @@ def load_problem(path, cache=None):
     problem.x0 = np.asarray(x0, dtype=float).ravel().copy()
     if m.get("name"):
         problem.name = m["name"]
-    if recommended is not None:
-        problem.recommended_options = recommended
+    if "recommended_options" in m:
+        # the file's declaration; a file without one keeps the builder's (stage, size)
+        problem.recommended_options = check_recommended(m["recommended_options"],
+                                                        "recommended_options")
     problem.manifest = m
     problem.reference = m.get("reference")
     problem.source = str(manifest_path)

@@ -49,7 +49,7 @@ def test_time_limit_zero_means_none(tmp_path, capsys):
 
 def test_negative_time_limit_is_refused(capsys):
     assert main(["compare", str(PROBLEMS / "tube-h3-weights.json"), "--time-limit", "-1"]) == 2
-    assert "--time-limit: expected seconds >= 0" in capsys.readouterr().err
+    assert "--time-limit: expected finite seconds >= 0" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("extra, words", [
@@ -58,7 +58,7 @@ def test_negative_time_limit_is_refused(capsys):
     (["--solvers", "ipopt", "--option", "bogus=1"], "ipopt: unknown option 'bogus'"),
     (["--solvers", "ipopt", "--option", "tol=-1"], "option tol must be > 0 (IPOPT's range)"),
     (["--solvers", "ipopt", "--option", "nlopt/maxeval=5"], "'nlopt' is none of the solvers"),
-    (["--solvers", "ipopt", "--time-limit", "nan"], "--time-limit: expected seconds >= 0"),
+    (["--solvers", "ipopt", "--time-limit", "nan"], "--time-limit: expected finite seconds >= 0"),
 ])
 def test_solvers_and_options_are_checked_before_the_first_solve(monkeypatch, capsys, extra,
                                                                   words):
@@ -69,9 +69,19 @@ def test_solvers_and_options_are_checked_before_the_first_solve(monkeypatch, cap
     assert words in capsys.readouterr().err
 
 
+def test_an_option_for_a_solver_spec_with_options_of_its_own(tmp_path):
+    out = tmp_path / "c"
+    assert main(["compare", str(PROBLEMS / "tube-h3-weights.json"),
+                 "--solvers", "ipopt,ipopt[tol=1e-9]", "--option", "ipopt[tol=1e-9]/max_iter=7",
+                 "--option", "ipopt/print_level=0", "--out", str(out), "--no-plots"]) == 0
+    rows = json.loads((out / "results.json").read_text())
+    plain, spec = rows[0]["options"], rows[1]["options"]
+    assert spec["max_iter"] == 7 and spec["tol"] == 1e-9 and "max_iter" not in plain
+
+
 @pytest.mark.parametrize("extra, words", [
-    (["--time-limit", "-1"], "--time-limit: expected seconds >= 0 (0 for none), got -1"),
-    (["--time-limit", "nan"], "--time-limit: expected seconds >= 0 (0 for none), got nan"),
+    (["--time-limit", "-1"], "--time-limit: expected finite seconds >= 0 (0 for none), got -1"),
+    (["--time-limit", "nan"], "--time-limit: expected finite seconds >= 0 (0 for none), got nan"),
     (["--option", "max_iter=-1"], "ipopt: option max_iter must be >= 0 (IPOPT's range)"),
     (["--option", "bound_frac=0.7"], "option bound_frac must be > 0 and <= 0.5"),
 ])

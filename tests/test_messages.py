@@ -99,6 +99,12 @@ def test_meaningless_numbers_are_refused_before_the_stages(small, tmp_path, caps
     assert not (tmp_path / "out").exists()
 
 
+def test_skin_options_take_what_the_api_documents():
+    opts = skin_options(mves_time_limit=None, refine_tol=0, seed=np.int64(3))
+    assert opts.mves_time_limit is None and opts.seed == 3
+    assert skin_options(mves_time_limit=float("inf")).mves_time_limit == float("inf")
+
+
 @pytest.mark.parametrize("options", [{"seed": 1.5}, {"seed": True}, {"refine_max_iter": -1},
                                      {"shippable_tol": float("inf")},
                                      {"shippable_max_iter": -3}, {"shippable_warmup_iter": 2.5}])

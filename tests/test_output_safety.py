@@ -359,3 +359,55 @@ def test_a_failed_batch_removes_the_folders_it_made_not_others(tmp_path):
             raise RuntimeError("stop")
     assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == [
         "o", "o/keep"]
+
+
+def test_poses_written_earlier_and_read_now_are_inputs_not_stale(anim_files, tmp_path):
+    # the second run reads OUT/poses (written by the first) and writes no poses: they are
+    # its inputs, never removed as an earlier run's stale outputs
+    out = tmp_path / "out"
+    assert _skin(anim_files, out, "--write-poses") == 0
+    before = {p.name: p.read_bytes() for p in (out / "poses").iterdir()}
+    assert main(["skin", str(anim_files.rest), str(out / "poses"), "-H", "3", "-o", str(out),
+                 "-q", "--mves-time-limit", "20"]) == 0
+    assert {p.name: p.read_bytes() for p in (out / "poses").iterdir()} == before
+
+
+@pytest.mark.parametrize("where", ["the record", "the second file"])
+def test_a_batch_stopped_midway_leaves_files_hsis_still_owns(tmp_path, monkeypatch, where):
+    import errno
+
+    import hsis_nlp.output as output
+
+    out = output.OutputDir(tmp_path)
+    with out.batch() as b:
+        b.write_text("a.txt", "a1")
+        b.write_text("b.txt", "b1")
+    real_replace, real_record = os.replace, output.OutputDir._write_record
+    calls = []
+
+    def replace(src, dst):
+        calls.append(dst)
+        if where == "the second file" and len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    def record(self, files):
+        if where == "the record":
+            raise OSError(errno.ENOSPC, "No space left on device", str(self.path / RECORD))
+        return real_record(self, files)
+
+    monkeypatch.setattr(output.os, "replace", replace)
+    monkeypatch.setattr(output.OutputDir, "_write_record", record)
+    with pytest.raises((OSError, KeyboardInterrupt)):
+        with out.batch() as b:
+            b.write_text("a.txt", "a2")
+            b.write_text("b.txt", "b2")
+    monkeypatch.undo()
+    if where == "the record":  # nothing replaced before the record was written
+        assert [(tmp_path / n).read_text() for n in ("a.txt", "b.txt")] == ["a1", "b1"]
+    assert out.owns("a.txt") and out.owns("b.txt")  # old or new content: hsis's either way
+    with out.batch() as b:  # so the rerun is not refused
+        b.write_text("a.txt", "a3")
+        b.write_text("b.txt", "b3")
+    assert [(tmp_path / n).read_text() for n in ("a.txt", "b.txt")] == ["a3", "b3"]
+    assert out.record()["a.txt"] == output.file_sha256(tmp_path / "a.txt")

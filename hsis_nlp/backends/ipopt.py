@@ -132,8 +132,9 @@ def ipopt_options():
     return out
 
 
-#: a bound of IPOPT's documented range: "0 < tol", "0 &le; max_iter", "0 < x &le; 1"
-_BOUND = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(<|&le;)"
+#: a number, and the relations of IPOPT's documented ranges: "0 < tol", "0 &le; max_iter",
+#: "0 < x &le; 1"
+_NUMBER, _RELATION = r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)", r"(<|&le;)"
 
 
 @functools.lru_cache(maxsize=1)
@@ -154,9 +155,8 @@ def ipopt_ranges():
         if not m or m.group(1).strip() == "unrestricted":
             continue
         text = " ".join(m.group(1).split())
-        lo = re.match(_BOUND + r"\s*" + re.escape(name), text)
-        hi = re.search(re.escape(name) + r"\s*(<|&le;)\s*([-+]?(?:\d+\.?\d*|\.\d+)"
-                       r"(?:[eE][-+]?\d+)?)", text)
+        lo = re.match(_NUMBER + r"\s*" + _RELATION + r"\s*" + re.escape(name), text)
+        hi = re.search(re.escape(name) + r"\s*" + _RELATION + r"\s*" + _NUMBER, text)
         out[name] = (float(lo.group(1)) if lo else -np.inf, bool(lo) and lo.group(2) == "<",
                      float(hi.group(2)) if hi else np.inf, bool(hi) and hi.group(1) == "<")
     return out
