@@ -190,6 +190,13 @@ def test_a_folder_given_as_a_problem_file_is_named_as_a_folder(tmp_path):
         load_problem(tmp_path)
 
 
+def test_a_stem_that_is_also_a_folder_loads_its_manifest(tmp_path):
+    p = _copy_problem(tmp_path)
+    (tmp_path / "tube-h3-weights").mkdir()  # the stem names a folder too
+    assert load_problem(tmp_path / "tube-h3-weights").stage == "weights"
+    assert load_problem(p).stage == "weights"
+
+
 def test_non_ascii_file_name_under_the_c_locale(small, tmp_path):
     (path,) = write_obj_sequence(tmp_path, small.rest[None], small.faces, names=["résumé"])
     code = ("import sys; from hsis_nlp.mesh import load_mesh; "
