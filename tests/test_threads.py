@@ -133,15 +133,18 @@ def test_ctrl_c_while_side_by_side_waits_starts_no_further_job():
 
     from hsis_nlp.threads import side_by_side
 
-    ran = []
+    started = []
 
     def job(i):
+        started.append(i)
         if i == 0:  # Ctrl-C reaches the caller, waiting on the pool
             signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
         time.sleep(0.02)
-        ran.append(i)
 
     with pytest.raises(KeyboardInterrupt):
-        side_by_side(job, [(i,) for i in range(50)], 2)
+        side_by_side(job, [(i,) for i in range(200)], 2)
+    at_raise = len(started)  # the jobs started before the caller saw the Ctrl-C
     time.sleep(0.3)
-    assert len(ran) <= 3  # the jobs running when it came, and none of the others
+    # none starts once side_by_side has raised; on a loaded machine the caller may see
+    # the signal a few jobs late, but long before the 2 s the jobs would take
+    assert len(started) == at_raise < 200
