@@ -132,6 +132,13 @@ def check_folder(path, arg="output folder"):
     return p
 
 
+def _plain_name(name):
+    """True for a relative file name without ``..``, ``.`` or an empty part (POSIX form)."""
+    parts = name.split("/")
+    return bool(name) and not name.startswith("/") and "\\" not in name and all(
+        p not in ("", ".", "..") for p in parts)
+
+
 def _holds(path, digest):
     """True if the file ``path`` has the content of ``digest`` (a record entry: a sha256,
     or a list of them, any of which counts; None: no entry)."""
@@ -201,8 +208,18 @@ class OutputDir:
         files = data.get("files") if isinstance(data, dict) else None
         if not isinstance(files, dict):
             return {}
+        # only plain relative names below this folder: an entry such as
+        # "poses/../../x" (a record edited by hand) owns nothing
         return {str(k): [str(d) for d in v] if isinstance(v, list) else str(v)
-                for k, v in files.items()}
+                for k, v in files.items() if _plain_name(str(k))}
+
+    def _inside(self, name):
+        """True if ``name``'s folder is really below this folder (no symlinked sub-folder
+        leads out of it)."""
+        try:
+            return (self.path / name).parent.resolve().is_relative_to(self.path.resolve())
+        except OSError:
+            return False
 
     def owns(self, name):
         """True if ``name`` (relative) is a file hsis wrote here and nobody changed since."""
@@ -312,7 +329,7 @@ class OutputDir:
                 os.chmod(tmp, _FILE_MODE)
                 os.replace(tmp, self.path / name)
             for name in stale:
-                if self.owns(name):
+                if self.owns(name) and self._inside(name):
                     os.unlink(self.path / name)
                 del files[name]
             self._write_record({**files, **new})

@@ -411,3 +411,27 @@ def test_a_batch_stopped_midway_leaves_files_hsis_still_owns(tmp_path, monkeypat
         b.write_text("b.txt", "b3")
     assert [(tmp_path / n).read_text() for n in ("a.txt", "b.txt")] == ["a3", "b3"]
     assert out.record()["a.txt"] == output.file_sha256(tmp_path / "a.txt")
+
+
+def test_a_hand_edited_record_never_reaches_outside_the_folder(tmp_path):
+    # an entry with '..' (or a sub-folder that is a symlink to elsewhere) owns nothing:
+    # stale-output removal never deletes a file outside OUT
+    from hsis_nlp.output import OutputDir, file_sha256
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("mine")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "1.obj").write_text("pose")
+    o = tmp_path / "o"
+    o.mkdir()
+    (o / "poses").symlink_to(elsewhere)
+    (o / RECORD).write_text(json.dumps({"format": "hsis_nlp.written", "format_version": 1,
+                                        "files": {"poses/../../victim.txt": file_sha256(victim),
+                                                  "poses/1.obj": file_sha256(elsewhere / "1.obj"),
+                                                  "/etc/passwd": "0" * 64}}))
+    out = OutputDir(o)
+    assert set(out.record()) == {"poses/1.obj"}
+    with out.batch(replace_stale=["poses"]) as b:
+        b.write_text("a.txt", "a")
+    assert victim.read_text() == "mine" and (elsewhere / "1.obj").read_text() == "pose"
