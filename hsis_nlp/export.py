@@ -319,7 +319,14 @@ class _Builder:
         self.accessors = []
 
     def add(self, array, kind, component, target=None, bounds=False):
-        array = np.ascontiguousarray(array, dtype=_DTYPES[component])
+        with np.errstate(over="ignore", invalid="ignore"):
+            array = np.ascontiguousarray(array, dtype=_DTYPES[component])
+        if component == _FLOAT and not np.isfinite(array).all():
+            # JSON has no Infinity, and a client cannot skin with it
+            raise ExportError(f"glTF: a {kind} accessor (of {array.shape[0]} entries) would "
+                              "hold values beyond 32-bit floats (|x| > 3.4e38) or NaN: the mesh "
+                              "or the rig's transformations are too large; rescale the "
+                              "animation (every pose by the same factor)")
         data = array.tobytes()
         view = {"buffer": 0, "byteOffset": self.offset, "byteLength": len(data)}
         if target is not None:
@@ -416,6 +423,8 @@ def glb_bytes(rest, faces, rig, fps=24.0, up="y", name="hsis"):
                           "or coincide); use a usual rate such as 24 or 30")
     if up not in ("y", "z"):
         raise ExportError(f"up: expected 'y' or 'z' (the input's up axis), got {up!r}")
+    if not isinstance(name, str):
+        raise ExportError(f"name: expected a string (glTF's names are), got {name!r}")
 
     T = rig.transforms
     if up == "z":

@@ -88,6 +88,10 @@ class Rig:
             )
         if not (np.isfinite(self.weights).all() and np.isfinite(self.transforms).all()):
             raise RigError("Rig: weights and transforms must be finite (found NaN or Inf)")
+        (N, H), P = self.weights.shape, self.transforms.shape[0]
+        if min(N, H, P) == 0:
+            raise RigError(f"Rig: empty ({N} vertices, {H} handles, {P} poses); a rig needs "
+                           "at least one of each")
 
     @property
     def n_vertices(self):

@@ -232,6 +232,26 @@ def test_fps_whose_key_times_float32_cannot_hold_is_refused(cases, fps):
         glb_bytes(rest, faces, rig, fps=fps)
 
 
+@pytest.mark.parametrize("where", ["mesh", "rig"])
+def test_values_beyond_float32_are_refused_not_written_as_infinity(cases, where):
+    rest, faces, rig = cases["rigid_k4"]
+    if where == "mesh":
+        rest = rest * 1e300
+    else:
+        T = rig.transforms.copy()
+        T[..., 3] = 1e39
+        rig = Rig(rig.weights, T)
+    with pytest.raises(ExportError, match="beyond 32-bit floats"):
+        glb_bytes(rest, faces, rig)
+
+
+@pytest.mark.parametrize("name", [5, None])
+def test_a_name_that_is_not_a_string_is_refused(cases, name):
+    rest, faces, rig = cases["rigid_k4"]
+    with pytest.raises(ExportError, match="name: expected a string"):
+        glb_bytes(rest, faces, rig, name=name)
+
+
 def test_write_is_atomic_and_refusal_writes_nothing(cases, tmp_path):
     rest, faces, rig = cases["rigid_k4"]
     path = write_glb(tmp_path / "a.glb", rest, faces, rig)

@@ -386,3 +386,9 @@ def test_write_obj_sequence_names_and_errors(tmp_path):
         write_obj_sequence(tmp_path, np.zeros((2, 3, 2)), faces)
     with pytest.raises(RigError, match="plain file names"):
         write_obj_sequence(tmp_path, poses, faces, names=["x/a", "b"])
+
+
+@pytest.mark.parametrize("N, H, P", [(0, 2, 3), (5, 0, 3), (5, 2, 0)])
+def test_an_empty_rig_is_refused_by_name(N, H, P):
+    with pytest.raises(RigError, match=rf"Rig: empty \({N} vertices, {H} handles, {P} poses\)"):
+        Rig(np.full((N, H), 1.0 / max(H, 1)), np.zeros((P, H, 3, 4)))
