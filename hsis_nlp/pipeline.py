@@ -125,11 +125,54 @@ MVES_TIME_LIMIT = 180.0
 MAX_COORDINATE = 1e100
 
 
+def _real_array(a, name, what):
+    """``a`` as a float array, or HsisError naming ``name`` (strings, ragged lists, complex
+    numbers: never silently cut to their real part)."""
+    try:
+        arr = np.asarray(a)
+        if np.iscomplexobj(arr):
+            raise TypeError("complex numbers")
+        return np.asarray(arr, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise HsisError(f"{name}: expected {what} of real numbers, got {type(a).__name__} "
+                        f"that is not one ({exc})") from None
+
+
+def _face_array(faces):
+    """``faces`` as an integer array: integer values only (a float array of whole numbers
+    passes), never bools, fractions or NaN."""
+    try:
+        arr = np.asarray(faces)
+    except (TypeError, ValueError) as exc:
+        raise HsisError(f"faces: expected an (F, 3) array of vertex indices ({exc})") from None
+    if arr.dtype.kind in "iu":
+        return arr
+    if arr.dtype.kind == "f" and arr.size and np.isfinite(arr).all() \
+            and (arr == np.round(arr)).all():
+        return arr.astype(np.int64)
+    if arr.dtype.kind == "f" and not arr.size:
+        return arr.astype(np.int64)
+    raise HsisError(f"faces: expected whole-number vertex indices (an integer array), got "
+                    f"dtype {arr.dtype}" + (" with fractions or NaN" if arr.dtype.kind == "f"
+                                            else ""))
+
+
+def handle_count(handles):
+    """``handles`` as an int: an integer, or a float with a whole value; HsisError else."""
+    ok = (isinstance(handles, (int, np.integer)) and not isinstance(handles, (bool, np.bool_))) \
+        or (isinstance(handles, (float, np.floating)) and np.isfinite(handles)
+            and float(handles).is_integer())
+    if not ok:
+        raise HsisError(f"handles: expected a whole number of handles (>= 2) or 'auto', got "
+                        f"{handles!r}")
+    return int(handles)
+
+
 def check_inputs(rest, poses, faces, handles):
     """Validate the arrays and H; raise HsisError with what to do."""
-    rest = np.asarray(rest, dtype=float)
-    poses = np.asarray(poses, dtype=float)
-    faces = np.asarray(faces)
+    rest = _real_array(rest, "rest", "an (N, 3) array")
+    poses = _real_array(poses, "poses", "a (P, N, 3) array")
+    faces = _face_array(faces)
     if rest.ndim != 2 or rest.shape[1] != 3:
         raise HsisError(f"rest: expected an (N, 3) array, got shape {rest.shape}")
     N = rest.shape[0]
@@ -155,7 +198,7 @@ def check_inputs(rest, poses, faces, handles):
                 f"numbers overflow double precision (beyond about {MAX_COORDINATE:.0e}): "
                 "rescale the meshes (every pose by the same factor)"
             )
-    H = int(handles)
+    H = handle_count(handles)
     if H < 2:
         raise HsisError(f"handles: need at least 2 handles, got {H}")
     # both bounds in one message: H <= N (a handle per vertex at most) and H - 1 < 3P
@@ -261,6 +304,14 @@ def skin_options(**given):
                             + (f"; did you mean {close[0]!r}?" if close else "")
                             + f" (options: {', '.join(names)})")
     opts = SkinOptions(**given)
+    for name, value, kinds, what in (
+            ("refine", opts.refine, (bool, np.bool_), "True or False"),
+            ("rigid", opts.rigid, (bool, np.bool_), "True or False"),
+            ("flat_solver", opts.flat_solver, (str, type(None)), "a back-end name or None"),
+            ("flat_options", opts.flat_options, (dict, type(None)), "a dict or None"),
+            ("mves_options", opts.mves_options, (dict, type(None)), "a dict or None")):
+        if not isinstance(value, kinds):
+            raise HsisError(f"{name}: expected {what}, got {value!r}")
     K = opts.max_influences
     if opts.flat_solver is None:
         opts.flat_solver = (DENSE_FLAT_SOLVER if K is None and not opts.rigid
@@ -698,9 +749,9 @@ def shippable_stage(values, options, log):
     H = fit.w.shape[1]
     K = H if options.max_influences is None else min(int(options.max_influences), H)
     kind = "rigid" if options.rigid else "affine"
-    if options.max_influences is not None and options.max_influences > H and not options.rigid:
-        log.warn("shippable", f"max_influences {options.max_influences} is more than the {H} "
-                 f"handles: every vertex may use all {H}, so the rig is dense, from the "
+    if options.max_influences is not None and options.max_influences >= H and not options.rigid:
+        log.warn("shippable", f"max_influences {options.max_influences} is not fewer than the "
+                 f"{H} handles: every vertex may use all {H}, so the rig is dense, from the "
                  "shippable rigs' flat; leave out max_influences (--max-influences) for the "
                  "dense default, whose flat is lower")
     log.say("shippable", f"at most {K} influences, {kind} handles")
@@ -941,6 +992,15 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
     if isinstance(handles, str):
         raise HsisError(f"handles: expected an integer >= 2 or 'auto', got {handles!r}")
     opts = skin_options(handles=handles, **options)
+    if progress is not None and not callable(progress):
+        raise HsisError(f"progress: expected a function of one message, or None; got "
+                        f"{progress!r}")
+    if problems_out is not None and not isinstance(problems_out, list):
+        raise HsisError(f"problems_out: expected a list (the problems solved are appended) or "
+                        f"None, got {problems_out!r}")
+    if blas_threads is not None and (not _is_count(blas_threads) or blas_threads < 1):
+        raise HsisError(f"blas_threads: expected a thread count >= 1 or None, got "
+                        f"{blas_threads!r}")
     with limited_threads(blas_threads), shown_warnings() as shown:
         t_all = time.perf_counter()
         inputs = SkinInputs.of(rest, poses, faces, opts.handles)

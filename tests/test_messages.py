@@ -122,10 +122,49 @@ def test_demo_writes_nothing_before_a_refusal(tmp_path, capsys, no_work, extra):
     assert not (tmp_path / "dm").exists()
 
 
-def test_more_influences_than_handles_warns(small):
-    rig, report = skin(small.rest, small.faces, small.poses, handles=3, max_influences=5)
+@pytest.mark.parametrize("change, words", [
+    ({"rest": "text"}, "rest: expected an (N, 3) array of real numbers"),
+    ({"rest": "complex"}, "rest: expected an (N, 3) array of real numbers"),
+    ({"faces": "bool"}, "faces: expected whole-number vertex indices (an integer array), got "
+                        "dtype bool"),
+    ({"faces": "fraction"}, "got dtype float64 with fractions or NaN"),
+    ({"handles": 3.7}, "handles: expected a whole number of handles (>= 2) or 'auto', got 3.7"),
+    ({"handles": None}, "handles: expected a whole number of handles"),
+    ({"handles": float("inf")}, "handles: expected a whole number of handles"),
+    ({"flat_solver": 123}, "flat_solver: expected a back-end name or None, got 123"),
+    ({"flat_options": [1, 2]}, "flat_options: expected a dict or None"),
+    ({"refine": "no"}, "refine: expected True or False, got 'no'"),
+    ({"progress": 5}, "progress: expected a function of one message, or None"),
+    ({"problems_out": {}}, "problems_out: expected a list"),
+    ({"blas_threads": "x"}, "blas_threads: expected a thread count >= 1 or None"),
+])
+def test_skin_refuses_arguments_of_the_wrong_kind_by_name(small, change, words, no_work):
+    rest, faces, poses = small.rest, small.faces, small.poses
+    kw = dict(change)
+    if kw.pop("rest", None) == "text":
+        rest = [["x", 0, 0]] + rest.tolist()[1:]
+    elif "rest" in change:
+        rest = rest + 1j
+    how = kw.pop("faces", None)
+    if how:
+        faces = faces.astype(bool) if how == "bool" else faces + 0.5
+    kw.setdefault("handles", 3)
+    with pytest.raises(HsisError) as exc:
+        skin(rest, faces, poses, **kw)
+    assert words in str(exc.value)
+
+
+def test_skin_takes_whole_floats_for_handles_and_faces(small):
+    rig, _ = skin(small.rest, small.faces.astype(float), small.poses, handles=3.0, refine=False)
+    assert rig.n_handles == 3
+
+
+@pytest.mark.parametrize("K", [3, 5])
+def test_as_many_influences_as_handles_or_more_warns(small, K):
+    rig, report = skin(small.rest, small.faces, small.poses, handles=3, max_influences=K)
     assert rig.weights.shape[1] == 3
-    assert any("max_influences 5 is more than the 3 handles" in w for w in report["warnings"])
+    assert any(f"max_influences {K} is not fewer than the 3 handles" in w
+               for w in report["warnings"])
 
 
 def _copy_problem(tmp_path, stem="tube-h3-weights"):
