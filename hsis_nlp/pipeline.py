@@ -1006,6 +1006,12 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         inputs = SkinInputs.of(rest, poses, faces, opts.handles)
         log = StageLog(progress, problems_out)
         P, N, _ = inputs.poses.shape
+        kept = N - int(np.floor(opts.outlier_fraction * N))
+        if kept < inputs.H:  # the MVES would refuse it, after the flat
+            raise HsisError(f"outlier_fraction (--outlier-fraction): {opts.outlier_fraction:g} "
+                            f"discards all but {kept} of the {N} vertices' flat points, and a "
+                            f"simplex of H={inputs.H} handles needs at least {inputs.H}; use a "
+                            "small fraction such as 0.01")
         too_big = memory_warning(N, P, inputs.H)
         if too_big:  # before any work: the user can stop it now
             log.warn("memory", too_big)

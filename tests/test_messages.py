@@ -154,6 +154,13 @@ def test_skin_refuses_arguments_of_the_wrong_kind_by_name(small, change, words, 
     assert words in str(exc.value)
 
 
+def test_an_outlier_fraction_that_leaves_too_few_points_is_refused_first(small, no_work):
+    N = small.rest.shape[0]
+    f = 1 - 1.5 / N  # keeps 2 points; H=3 needs 3
+    with pytest.raises(HsisError, match=r"discards all but 2 of the .* needs at least 3"):
+        skin(small.rest, small.faces, small.poses, handles=3, outlier_fraction=f)
+
+
 def test_skin_takes_whole_floats_for_handles_and_faces(small):
     rig, _ = skin(small.rest, small.faces.astype(float), small.poses, handles=3.0, refine=False)
     assert rig.n_handles == 3
