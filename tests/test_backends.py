@@ -247,8 +247,9 @@ def test_nlopt_invalid_arguments_become_an_error_result():
                 lbg=[1.0], ubg=[0.0], x0=[0.5, 1.5])
     r = solve(q, "nlopt:LD_SLSQP")
     assert r.status is Status.ERROR and "lbg[0] = 1.0 > ubg[0] = 0.0" in r.message
-    r = solve(HAND_MADE["rosenbrock"](), "nlopt:LD_LBFGS", x0=[np.nan, 0.0])
-    assert r.status is Status.ERROR and "x0[0] = nan is not finite" in r.message
+    # a non-finite start is refused before any back-end runs (it was an error Result)
+    with pytest.raises(SolverError, match="x0 holds NaN or Inf"):
+        solve(HAND_MADE["rosenbrock"](), "nlopt:LD_LBFGS", x0=[np.nan, 0.0])
 
 
 def test_nlopt_moves_x0_into_the_bounds():
@@ -983,3 +984,26 @@ def test_a_coarse_reduction_never_returns_a_point_above_the_start(repeated_poses
         opts.update(als_warmup_iter=0, sub_iter=0)
     r = solve(problem, solver, opts, x0=x)
     assert r.objective <= problem.evaluate(x)
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "alternating", "varpro"])
+@pytest.mark.parametrize("x0, words", [
+    ("nan", "x0 holds NaN or Inf"), ("short", "x0 has 3 entries, the problem has"),
+    ("text", "x0 must be"), ("complex", "x0 must be"),
+])
+def test_solve_checks_the_start_point_for_every_back_end(solver, x0, words):
+    problem = synthetic("closest_flat")
+    start = {"nan": np.full(problem.n, np.nan), "short": np.zeros(3), "text": ["a"] * problem.n,
+             "complex": problem.x0 + 1j}[x0]
+    with pytest.raises(SolverError, match=words):
+        solve(problem, solver, x0=start)
+
+
+@pytest.mark.parametrize("args, words", [
+    (("flat.json",), "expected a Problem"), ((None,), "expected a Problem"),
+    (("P", 5), "solver must be a name"), (("P", "ipopt", "max_iter=3"), "options must be a dict"),
+])
+def test_solve_refuses_arguments_of_the_wrong_kind(args, words):
+    args = tuple(synthetic("closest_flat") if a == "P" else a for a in args)
+    with pytest.raises(SolverError, match=words):
+        solve(*args)

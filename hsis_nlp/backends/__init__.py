@@ -18,6 +18,8 @@ The contract of a back-end module (what :func:`accepts`, :func:`time_option`,
 
 import importlib
 
+import numpy as np
+
 from ..errors import SolverError
 
 #: back-end name -> module that defines ``solve(problem, options, algorithm)``
@@ -115,6 +117,23 @@ def recommended_options(problem, solver, options=None):
     return {k: v for k, v in out.items() if k not in given}
 
 
+def _start_point(x0, n):
+    """``x0`` as a finite real (n,) array, or SolverError saying what it is instead."""
+    try:
+        a = np.asarray(x0)
+        if np.iscomplexobj(a):
+            raise TypeError("complex numbers")
+        a = np.asarray(a, dtype=float).ravel()
+    except (TypeError, ValueError) as exc:
+        raise SolverError(f"solve: x0 must be {n} real numbers ({exc})") from None
+    if a.size != n:
+        raise SolverError(f"solve: x0 has {a.size} entries, the problem has {n} variables")
+    if not np.isfinite(a).all():
+        raise SolverError("solve: x0 holds NaN or Inf; give a finite start (or none: the "
+                          "problem's own)")
+    return a
+
+
 def solve(problem, solver="ipopt", options=None, x0=None, recommended=True, **warm):
     """Solve ``problem`` with the named back-end.
 
@@ -139,6 +158,17 @@ def solve(problem, solver="ipopt", options=None, x0=None, recommended=True, **wa
     -------
     Result
     """
+    from ..problem import Problem
+
+    if not isinstance(problem, Problem):
+        raise SolverError(f"solve: expected a Problem (e.g. from load_problem), got "
+                          f"{type(problem).__name__}")
+    if not isinstance(solver, str):
+        raise SolverError(f"solve: solver must be a name such as 'ipopt', got {solver!r}")
+    if options is not None and not isinstance(options, dict):
+        raise SolverError(f"solve: options must be a dict of option -> value, got {options!r}")
+    if x0 is not None:
+        x0 = _start_point(x0, problem.n)
     base, algo = parse_solver(solver)
     options = dict(options or {})
     applied = recommended_options(problem, solver, options) if recommended else {}
