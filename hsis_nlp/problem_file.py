@@ -226,11 +226,20 @@ def save_problem(path, problem, reference=None, provenance=None):
     pathlib.Path
         The manifest path.
     """
+    from .problem import Problem
+
+    if not isinstance(problem, Problem):
+        raise ProblemError(f"save_problem: expected a Problem, got {type(problem).__name__}")
     if problem.stage not in BUILDERS:
         raise ProblemError(
             f"save_problem: stage {problem.stage!r} has no registered builder "
             f"(known: {', '.join(sorted(BUILDERS))}); register_builder() it first"
         )
+    if not str(path).strip():
+        raise ProblemError("save_problem: got an empty path; give a stem such as "
+                           "problems/flat, or a folder")
+    if provenance is not None and not isinstance(provenance, dict):
+        raise ProblemError(f"save_problem: provenance must be a dict, got {provenance!r}")
     p = Path(path)
     if p.is_dir():
         stem = problem_stem(problem.stage, problem.name)
@@ -281,12 +290,17 @@ def save_problem(path, problem, reference=None, provenance=None):
         "reference": _jsonable(reference, "reference"),
         "provenance": _jsonable(prov, "provenance"),
     }
+    try:  # the manifest's text first: a value JSON cannot hold stops it before any file
+        text = _dumps(manifest) + "\n"
+    except ValueError as exc:
+        raise ProblemError(f"save_problem: the manifest cannot be written as JSON ({exc}); "
+                           "check the reference and provenance for NaN or Inf") from None
     check_folder(manifest_path.parent, "save_problem")
     manifest_path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(npz_path, "wb", error=ProblemError) as f:
         np.savez_compressed(f, **arrays)
     with atomic_open(manifest_path, "w", error=ProblemError) as f:
-        f.write(_dumps(manifest) + "\n")
+        f.write(text)
     return manifest_path
 
 

@@ -230,3 +230,17 @@ def test_npz_is_a_zip_of_npy_only(saved_flat):
     # the archive is plain .npy members: readable by any numpy, no pickle inside
     with zipfile.ZipFile(saved_flat[0].with_suffix(".npz")) as z:
         assert all(n.endswith(".npy") for n in z.namelist())
+
+
+def test_save_problem_refuses_before_writing_anything(tmp_path, monkeypatch):
+    problem = synthetic("closest_flat")
+    monkeypatch.chdir(tmp_path)
+    for args, words in [(("", problem), "empty path"), (("p", "flat"), "expected a Problem"),
+                        (("p", problem, None, [1]), "provenance must be a dict")]:
+        with pytest.raises(ProblemError, match=words):
+            save_problem(*args)
+    # a reference JSON cannot hold: refused before the NPZ is written (it was left alone)
+    with pytest.raises(ProblemError, match="cannot be written as JSON"):
+        save_problem(tmp_path / "e", problem, reference={"objective": float("nan"),
+                                                         "objective_tol": 1.0})
+    assert list(tmp_path.iterdir()) == []
