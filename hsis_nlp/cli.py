@@ -181,8 +181,8 @@ def _check_handles_args(args):
     if args.handles != "auto" and args.target_erms is not None:
         raise HsisError(f"--target-erms: only with -H auto (got -H {args.handles}); "
                         "use -H auto --target-erms E or leave --target-erms out")
-    if args.target_erms is not None and not args.target_erms > 0:
-        raise HsisError(f"--target-erms: expected an E_RMS > 0, got {args.target_erms}")
+    if args.target_erms is not None and not 0 < args.target_erms < float("inf"):
+        raise HsisError(f"--target-erms: expected a finite E_RMS > 0, got {args.target_erms}")
 
 
 def _skin_options(parser):

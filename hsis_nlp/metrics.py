@@ -328,6 +328,10 @@ def evaluate(rest, poses, rig=None, weight_tol=0.0):
     if not isinstance(rig, Rig):
         raise RigError(f"evaluate: rig must be a Rig, got {type(rig).__name__}; call "
                        "evaluate(anim, rig) or evaluate(rest, poses, rig)")
+    if isinstance(weight_tol, (bool, np.bool_)) or not isinstance(
+            weight_tol, (int, float, np.number)) or not 0 <= weight_tol < np.inf:
+        raise RigError(f"evaluate: weight_tol must be a finite number >= 0 (a weight above it "
+                       f"counts as an influence), got {weight_tol!r}")
     rest = _as_points("rest", rest)
     poses = _as_poses("poses", poses, rest.shape[0])
     N, P = rest.shape[0], poses.shape[0]

@@ -161,6 +161,21 @@ def test_an_outlier_fraction_that_leaves_too_few_points_is_refused_first(small, 
         skin(small.rest, small.faces, small.poses, handles=3, outlier_fraction=f)
 
 
+@pytest.mark.parametrize("tol", ["x", float("nan"), -1.0, True])
+def test_evaluate_refuses_a_weight_tolerance_that_means_nothing(small, tol):
+    from hsis_nlp import evaluate
+
+    with pytest.raises(HsisError, match="weight_tol must be a finite number >= 0"):
+        evaluate(small.rest, small.poses, small.rig, weight_tol=tol)
+
+
+def test_target_erms_inf_is_refused_by_its_flag(small, tmp_path, capsys, no_work):
+    paths = write_animation(tmp_path / "a", small)
+    assert main(["skin", str(paths.rest), str(tmp_path / "a" / "poses"), "-H", "auto",
+                 "--target-erms", "inf", "-o", str(tmp_path / "out"), "-q"]) == 2
+    assert "--target-erms: expected a finite E_RMS > 0, got inf" in capsys.readouterr().err
+
+
 def test_skin_takes_whole_floats_for_handles_and_faces(small):
     rig, _ = skin(small.rest, small.faces.astype(float), small.poses, handles=3.0, refine=False)
     assert rig.n_handles == 3
