@@ -543,7 +543,7 @@ def _demo(args):
     out = Path(args.out)
     anim_out = OutputDir(out / "animation", "-o")
     res_out = OutputDir(out / "result", "-o")
-    from .pipeline import check_inputs, skin_options
+    from .pipeline import check_inputs, check_outlier_fraction, skin_options
 
     # every option and H checked before the example is written (skin checks them again)
     skin_options(handles=2 if args.handles == "auto" else args.handles,
@@ -551,6 +551,8 @@ def _demo(args):
     anim = demo_animation(seed=args.seed)
     if args.handles != "auto":
         check_inputs(anim.rest, anim.poses, anim.faces, args.handles)
+    check_outlier_fraction(anim.rest.shape[0], 2 if args.handles == "auto" else args.handles,
+                           args.outlier_fraction)
     anim_names = (["rest.obj", "rig.npz"]
                   + [f"poses/{n}" for n in _pose_file_names(len(anim.poses))])
     anim_out.check(anim_names)

@@ -135,7 +135,10 @@ def check_folder(path, arg="output folder"):
 def _plain_name(name):
     """True for a relative file name without ``..``, ``.`` or an empty part (POSIX form)."""
     parts = name.split("/")
-    return bool(name) and not name.startswith("/") and "\\" not in name and all(
+    # a backslash separates folders only where the system says so (on POSIX it is a
+    # letter of a name, and hsis writes such pose file names)
+    windows = "\\" in (os.sep, os.altsep)
+    return bool(name) and not name.startswith("/") and not (windows and "\\" in name) and all(
         p not in ("", ".", "..") for p in parts)
 
 
@@ -329,7 +332,9 @@ class OutputDir:
                 os.chmod(tmp, _FILE_MODE)
                 os.replace(tmp, self.path / name)
             for name in stale:
-                if self.owns(name) and self._inside(name):
+                if not self._inside(name):  # through a symlinked folder: left, still listed
+                    continue
+                if self.owns(name):
                     os.unlink(self.path / name)
                 del files[name]
             self._write_record({**files, **new})

@@ -159,6 +159,8 @@ def _face_array(faces):
 
 def handle_count(handles):
     """``handles`` as an int: an integer, or a float with a whole value; HsisError else."""
+    if isinstance(handles, np.ndarray) and handles.ndim == 0:
+        handles = handles.item()
     ok = (isinstance(handles, (int, np.integer)) and not isinstance(handles, (bool, np.bool_))) \
         or (isinstance(handles, (float, np.floating)) and np.isfinite(handles)
             and float(handles).is_integer())
@@ -283,6 +285,30 @@ def _check_numbers(opts):
         if not ok:  # (NaN fails every comparison)
             raise HsisError(f"{name}{f' ({flag})' if flag else ''}: expected {what}, "
                             f"got {value!r}")
+
+
+def _check_call(progress, problems_out, blas_threads):
+    """:func:`skin`'s own arguments, checked before anything runs (also with handles='auto')."""
+    if progress is not None and not callable(progress):
+        raise HsisError(f"progress: expected a function progress(stage, message), or None; "
+                        f"got {progress!r}")
+    if problems_out is not None and not isinstance(problems_out, list):
+        raise HsisError(f"problems_out: expected a list (the problems solved are appended) or "
+                        f"None, got {problems_out!r}")
+    if blas_threads is not None and (not _is_count(blas_threads) or blas_threads < 1):
+        raise HsisError(f"blas_threads: expected a thread count >= 1 or None, got "
+                        f"{blas_threads!r}")
+
+
+def check_outlier_fraction(n_points, handles, fraction):
+    """Refuse an ``outlier_fraction`` that leaves fewer than ``handles`` of the ``n_points``
+    flat points: the MVES needs H of them (before any work; it would fail after the flat)."""
+    kept = n_points - int(np.floor(fraction * n_points))
+    if kept < handles:
+        raise HsisError(f"outlier_fraction (--outlier-fraction): {fraction:g} discards all but "
+                        f"{kept} of the {n_points} vertices' flat points, and a simplex of "
+                        f"H={handles} handles needs at least {handles}; use a small fraction "
+                        "such as 0.01")
 
 
 def skin_options(**given):
@@ -980,6 +1006,7 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
         error, flat lower bound, compression ratio, options and versions.
     """
     rest, faces, poses = animation_arrays(animation, faces, poses, "skin")
+    _check_call(progress, problems_out, blas_threads)
     if isinstance(handles, str) and handles == "auto":
         if target_e_rms is None or not np.isfinite(float(target_e_rms)) or target_e_rms <= 0:
             raise HsisError(f"target_e_rms: handles='auto' needs a target E_RMS > 0 (e.g. 1.0), "
@@ -992,26 +1019,12 @@ def skin(animation, faces=None, poses=None, handles=10, *, progress=None, proble
     if isinstance(handles, str):
         raise HsisError(f"handles: expected an integer >= 2 or 'auto', got {handles!r}")
     opts = skin_options(handles=handles, **options)
-    if progress is not None and not callable(progress):
-        raise HsisError(f"progress: expected a function of one message, or None; got "
-                        f"{progress!r}")
-    if problems_out is not None and not isinstance(problems_out, list):
-        raise HsisError(f"problems_out: expected a list (the problems solved are appended) or "
-                        f"None, got {problems_out!r}")
-    if blas_threads is not None and (not _is_count(blas_threads) or blas_threads < 1):
-        raise HsisError(f"blas_threads: expected a thread count >= 1 or None, got "
-                        f"{blas_threads!r}")
     with limited_threads(blas_threads), shown_warnings() as shown:
         t_all = time.perf_counter()
         inputs = SkinInputs.of(rest, poses, faces, opts.handles)
         log = StageLog(progress, problems_out)
         P, N, _ = inputs.poses.shape
-        kept = N - int(np.floor(opts.outlier_fraction * N))
-        if kept < inputs.H:  # the MVES would refuse it, after the flat
-            raise HsisError(f"outlier_fraction (--outlier-fraction): {opts.outlier_fraction:g} "
-                            f"discards all but {kept} of the {N} vertices' flat points, and a "
-                            f"simplex of H={inputs.H} handles needs at least {inputs.H}; use a "
-                            "small fraction such as 0.01")
+        check_outlier_fraction(N, inputs.H, opts.outlier_fraction)
         too_big = memory_warning(N, P, inputs.H)
         if too_big:  # before any work: the user can stop it now
             log.warn("memory", too_big)
@@ -1059,6 +1072,7 @@ def _skin_auto(rest, faces, poses, target, progress, problems_out, blas_threads,
     t0 = time.perf_counter()
     with limited_threads(blas_threads):
         inputs = SkinInputs.of(rest, poses, faces, 2)
+        check_outlier_fraction(inputs.rest.shape[0], 2, opts.outlier_fraction)
         log = StageLog(progress, None)
         H, tried = choose_handles(inputs, opts, log, target)
     search = time.perf_counter() - t0

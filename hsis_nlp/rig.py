@@ -552,7 +552,7 @@ def read_skin_text(path):
     metadata["comments"] = comments
     try:
         return Rig(weights, transforms, metadata)
-    except RigError as exc:  # pragma: no cover - checked above
+    except RigError as exc:  # an empty rig (NVERTICES=0 ...); the rest is checked above
         raise RigError(f"{path}: {exc}") from None
 
 

@@ -134,7 +134,7 @@ def test_demo_writes_nothing_before_a_refusal(tmp_path, capsys, no_work, extra):
     ({"flat_solver": 123}, "flat_solver: expected a back-end name or None, got 123"),
     ({"flat_options": [1, 2]}, "flat_options: expected a dict or None"),
     ({"refine": "no"}, "refine: expected True or False, got 'no'"),
-    ({"progress": 5}, "progress: expected a function of one message, or None"),
+    ({"progress": 5}, "progress: expected a function progress(stage, message), or None"),
     ({"problems_out": {}}, "problems_out: expected a list"),
     ({"blas_threads": "x"}, "blas_threads: expected a thread count >= 1 or None"),
 ])
@@ -174,6 +174,26 @@ def test_target_erms_inf_is_refused_by_its_flag(small, tmp_path, capsys, no_work
     assert main(["skin", str(paths.rest), str(tmp_path / "a" / "poses"), "-H", "auto",
                  "--target-erms", "inf", "-o", str(tmp_path / "out"), "-q"]) == 2
     assert "--target-erms: expected a finite E_RMS > 0, got inf" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kw, words", [
+    ({"progress": 5}, "progress: expected a function"),
+    ({"problems_out": ()}, "problems_out: expected a list"),
+    ({"blas_threads": "2"}, "blas_threads: expected a thread count"),
+    ({"outlier_fraction": 0.9999}, "discards all but"),
+])
+def test_handles_auto_checks_its_arguments_before_the_search(small, kw, words, monkeypatch):
+    import hsis_nlp.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "choose_handles", lambda *a, **k: pytest.fail("searched"))
+    with pytest.raises(HsisError, match=words):
+        skin(small.rest, small.faces, small.poses, handles="auto", target_e_rms=1.0, **kw)
+
+
+def test_demo_checks_the_outlier_fraction_before_writing(tmp_path, capsys, no_work):
+    assert main(["demo", "-o", str(tmp_path / "dm"), "-q", "--outlier-fraction", "0.9999"]) == 2
+    assert "discards all but" in capsys.readouterr().err
+    assert not (tmp_path / "dm").exists()
 
 
 def test_skin_takes_whole_floats_for_handles_and_faces(small):

@@ -435,3 +435,29 @@ def test_a_hand_edited_record_never_reaches_outside_the_folder(tmp_path):
     with out.batch(replace_stale=["poses"]) as b:
         b.write_text("a.txt", "a")
     assert victim.read_text() == "mine" and (elsewhere / "1.obj").read_text() == "pose"
+
+
+def test_reruns_through_a_symlinked_poses_folder_are_not_refused(anim_files, tmp_path):
+    # stale files behind a symlinked folder stay, and stay hsis's: a later run may replace them
+    from hsis_nlp.output import OutputDir
+
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "poses").symlink_to(elsewhere)
+    out = OutputDir(tmp_path / "o")
+    for names in (["1", "2"], ["1"], ["1", "2"]):
+        with out.batch(replace_stale=["poses"]) as b:
+            for n in names:
+                b.write_text(f"poses/{n}.obj", n)
+    assert sorted(p.name for p in elsewhere.iterdir()) == ["1.obj", "2.obj"]
+
+
+def test_a_pose_name_with_a_backslash_is_hsis_s_on_the_next_run(tmp_path):
+    from hsis_nlp.output import OutputDir
+
+    out = OutputDir(tmp_path / "o")
+    for text in ("a", "b"):
+        with out.batch() as b:
+            b.write_text("poses/p\\1.obj", text)
+    assert (tmp_path / "o" / "poses" / "p\\1.obj").read_text() == "b"
