@@ -546,13 +546,12 @@ def _demo(args):
     from .pipeline import check_inputs, check_outlier_fraction, skin_options
 
     # every option and H checked before the example is written (skin checks them again)
-    skin_options(handles=2 if args.handles == "auto" else args.handles,
-                 **_skin_options_of(args))
+    least_h = 2 if args.handles == "auto" else args.handles  # the search starts at 2
+    skin_options(handles=least_h, **_skin_options_of(args))
     anim = demo_animation(seed=args.seed)
     if args.handles != "auto":
         check_inputs(anim.rest, anim.poses, anim.faces, args.handles)
-    check_outlier_fraction(anim.rest.shape[0], 2 if args.handles == "auto" else args.handles,
-                           args.outlier_fraction)
+    check_outlier_fraction(anim.rest.shape[0], least_h, args.outlier_fraction)
     anim_names = (["rest.obj", "rig.npz"]
                   + [f"poses/{n}" for n in _pose_file_names(len(anim.poses))])
     anim_out.check(anim_names)

@@ -334,7 +334,7 @@ class OutputDir:
             for name in stale:
                 if not self._inside(name):  # through a symlinked folder: left, still listed
                     continue
-                if self.owns(name):
+                if _holds(self.path / name, files[name]):  # unchanged since: hsis's
                     os.unlink(self.path / name)
                 del files[name]
             self._write_record({**files, **new})
